@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Create .venv with Python 3.11 and install torchprobe into it (editable) with the
-# extras given as arguments (default: test,bench). Re-running is cheap: pip is skipped when
+# extras given as arguments (default: test,bench,plots,ray). Re-running is cheap: pip is skipped when
 # pyproject.toml and the constraints have not changed since the last install.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-extras="${1:-test,bench}"
+extras="${1:-test,bench,plots,ray}"
 py="${PYTHON:-$(command -v python3.11 || command -v python3)}"
 if [ ! -x .venv/bin/python ]; then
   "$py" -m venv .venv

@@ -92,7 +92,8 @@ def test_episode_result_to_dict_is_json():
         mean_angular_jerk=0.0, min_distance=7.0, fallbacks=0, constraint_violation=0.0, planner_ms=1.0, wall_s=1.0,
         agent_phi=np.ones((3, 3)), agent_defensive=np.array([True, False, False]), phi_mean=np.zeros((3, 3, 3)),
         phi2_ranking=[0, 1, 2], candidate=np.array([1, 1]), trajectory={"ego": np.zeros((3, 4))})
-    d = r.to_dict()
+    assert "trajectory" not in r.to_dict()
+    d = r.to_dict(trajectory=True)
     back = json.loads(json.dumps(d, allow_nan=False))
     assert back["time_to_merge"] is None and back["agent_defensive"] == [True, False, False]
     assert np.array(back["phi_mean"]).shape == (3, 3, 3) and back["trajectory"]["ego"][0] == [0, 0, 0, 0]

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import time
 from dataclasses import dataclass
 from typing import Any, Optional, Sequence
@@ -111,6 +112,7 @@ class _Episode:
     info: list
     violation: list
     phi: list
+    extra: dict
     agent_phi: np.ndarray
     agent_defensive: np.ndarray
     steps: int = 0
@@ -118,6 +120,10 @@ class _Episode:
     terminated: bool = False
     truncated: bool = False
     fallbacks: int = 0
+
+
+#: Per-step arrays kept with ``record=True`` (see :class:`EpisodeResult`'s trajectory).
+_RECORDED = ("risk", "probs", "pred_means", "pred_covs", "plan", "particles", "log_weights", "frames")
 
 
 class ClosedLoop:
@@ -140,13 +146,14 @@ class ClosedLoop:
         planner: an object with the :meth:`Planner.plan` signature (tests inject
             one); default ``Planner(planner_cfg)``.
         record: keep the trajectories in each result.
+        render: with ``record``, keep an ``rgb_array`` frame per step (for videos).
     """
 
     def __init__(self, scenes: str | Sequence[str], planner_cfg: Optional[PlannerConfig] = None,
                  predictor: str | Predictor = "glk", belief_cfg: Optional[BeliefConfig] = None,
                  reference_cfg: Optional[ReferenceConfig] = None, env_overrides: Optional[dict] = None,
                  history_length: int = 10, dtype=torch.float32, device="cpu", planner: Any = None,
-                 record: bool = True):
+                 record: bool = True, render: bool = False):
         self.scenes = [scenes] if isinstance(scenes, str) else list(scenes)
         self.planner = planner if planner is not None else Planner(planner_cfg or PlannerConfig())
         self.cfg: PlannerConfig = getattr(self.planner, "cfg", planner_cfg or PlannerConfig())
@@ -163,6 +170,8 @@ class ClosedLoop:
         self.history_length = int(history_length)
         self.dtype, self.device = dtype, device
         self.record = record
+        self.render = bool(render and record)
+        self.batch_id = ""
         self.episodes: list[_Episode] = []
         self.max_steps: Optional[int] = None
 
@@ -175,7 +184,8 @@ class ClosedLoop:
         if len(scenes) != len(seeds):
             raise ValueError(f"seeds: expected {len(scenes)} (one per scene), got {len(seeds)}")
         self.max_steps = max_steps
-        envs = [make_env(sc, **self.env_overrides) for sc in scenes]
+        envs = [make_env(sc, render_mode="rgb_array" if self.render else None, **self.env_overrides)
+                for sc in scenes]
         counts = [e.unwrapped.scene.num_agents for e in envs]
         N = max(counts, default=0)
         self.episodes = []
@@ -194,14 +204,18 @@ class ClosedLoop:
                 lane_width=float(lane.width_at(0.0)),
                 vehicle_length=float(u.vehicle.LENGTH), num_agents=n,
                 ego=[], agents=[], in_lane=[], crashed=[], controls=[], fell_back=[], candidate=[], info=[],
-                violation=[], phi=[],
+                violation=[], phi=[], extra={k: [] for k in _RECORDED},
                 agent_phi=np.array(info["agent_phi"]), agent_defensive=np.array(info["agent_defensive"]))
             self._record_info(ep, info, N)
+            if self.render:
+                ep.extra["frames"].append(np.asarray(env.render(), dtype=np.uint8))
             self.episodes.append(ep)
         B = len(self.episodes)
         self._rows = list(range(B))
         self._t = 0
         self._planner_ms: list[float] = []
+        self._timing = dict(sim_s=0.0, observe_s=0.0, predict_s=0.0, belief_s=0.0, plan_s=0.0)
+        self.batch_id = f"{os.getpid()}-{time.time_ns()}-{id(self):x}"
         self._t0 = time.perf_counter()
         self._wall = 0.0
         self._num_agents = N
@@ -243,8 +257,10 @@ class ClosedLoop:
         if not self._rows:
             return False
         eps = [self.episodes[e] for e in self._rows]
+        tick = time.perf_counter()
         obs = to_observation(stack_observations([observe(ep.env.unwrapped, ep.history) for ep in eps]),
                              self.dtype, self.device)
+        tick = self._lap("observe_s", tick)
         if self._prev_pred is not None:
             observed = obs.current[..., :2]
             seen = obs.agent_mask & obs.history_mask[:, :, -1]
@@ -254,6 +270,10 @@ class ClosedLoop:
         mean, _ = posterior_mean_cov(self._belief)
         for i, ep in enumerate(eps):
             ep.phi.append(mean[i].detach().cpu().double().numpy())
+            if self.record:
+                ep.extra["particles"].append(self._belief.particles[i].detach().cpu().numpy())
+                ep.extra["log_weights"].append(self._belief.log_weights[i].detach().cpu().numpy())
+        tick = self._lap("belief_s", tick)
 
         keep = [i for i, ep in enumerate(eps) if not ep.done]
         if len(keep) < len(eps):
@@ -268,6 +288,7 @@ class ClosedLoop:
         T, dt = oc.horizon, oc.dt
         out = self.predictor(obs, self._pred_state)
         self._pred_state = out.state
+        tick = self._lap("predict_s", tick)
         kw = dict(dtype=self.dtype, device=self.device)
         v_bar = torch.tensor([ep.v_bar for ep in eps], **kw)
         lane_y = torch.tensor([ep.lane_y for ep in eps], **kw)
@@ -283,10 +304,10 @@ class ClosedLoop:
                                     origin_y if rc.hold == "origin" else None, align)
         ego = EgoState(obs.ego)
 
-        t0 = time.perf_counter()
         result: PlanResult = self.planner.plan(ego, reference, out.mixture, self._belief, agents_ref,
                                                warm_start=self._warm)
-        self._planner_ms.append(1000.0 * (time.perf_counter() - t0))
+        self._planner_ms.append(1000.0 * (time.perf_counter() - tick))
+        tick = self._lap("plan_s", tick)
 
         controls, states = result.controls.detach(), result.states.detach()
         fell_back = result.diagnostics.fell_back.detach().cpu().numpy().astype(bool).copy()
@@ -301,6 +322,15 @@ class ClosedLoop:
         info = result.diagnostics.info_per_agent.detach().cpu().double().numpy()
         violation = result.diagnostics.constraint_violation.detach().cpu().double().numpy()
         u0 = controls[:, 0].detach().cpu().double().numpy()
+        if self.record:
+            mix = out.mixture
+            rec = dict(risk=result.diagnostics.risk.detach().amax(-1), probs=mix.probs.detach(),
+                       pred_means=mix.means.detach(), pred_covs=mix.covs.detach(), plan=states)
+            rec = {k: v.cpu().numpy() for k, v in rec.items()}
+            for i, ep in enumerate(eps):
+                for k, v in rec.items():
+                    ep.extra[k].append(v[i])
+        tick = self._lap("belief_s", tick)  # bookkeeping of the step, counted with the belief
 
         for i, ep in enumerate(eps):
             u = ep.env.unwrapped
@@ -321,6 +351,9 @@ class ClosedLoop:
             limit = self.max_steps is not None and ep.steps >= self.max_steps
             ep.terminated, ep.truncated = bool(term), bool(trunc or (limit and not term))
             ep.done = ep.terminated or ep.truncated
+            if self.render:
+                ep.extra["frames"].append(np.asarray(ep.env.render(), dtype=np.uint8))
+        self._lap("sim_s", tick)
 
         self._warm = shift_controls(controls)
         self._prev_pred = out.mixture
@@ -328,6 +361,11 @@ class ClosedLoop:
         self._prev_path = states[:, 1:, :2]
         self._t += 1
         return True
+
+    def _lap(self, key: str, since: float) -> float:
+        now = time.perf_counter()
+        self._timing[key] += now - since
+        return now
 
     # ------------------------------------------------------------------ results
 
@@ -351,6 +389,12 @@ class ClosedLoop:
                             controls=np.stack(ep.controls) if S else np.zeros((0, 2)),
                             in_target_lane=np.array(ep.in_lane), fell_back=np.array(ep.fell_back, dtype=bool),
                             info=np.stack(ep.info)[:, : ep.num_agents] if S else np.zeros((0, ep.num_agents)))
+                n = ep.num_agents
+                for k, v in ep.extra.items():
+                    if v and k != "plan" and k != "frames":
+                        traj[k] = np.stack(v)[:, :n]
+                    elif v:
+                        traj[k] = np.stack(v)
             out.append(EpisodeResult(
                 scene=ep.scene, seed=ep.seed, planner=self.cfg.name, predictor=str(self.predictor_name),
                 steps=ep.steps, duration=ep.steps * self.objective.dt, terminated=ep.terminated,
@@ -361,7 +405,8 @@ class ClosedLoop:
                 min_distance=m["min_distance"], fallbacks=ep.fallbacks,
                 constraint_violation=max(ep.violation, default=0.0), planner_ms=ms, wall_s=wall,
                 agent_phi=ep.agent_phi, agent_defensive=ep.agent_defensive, phi_mean=phi, phi2_ranking=ranking,
-                candidate=np.array(ep.candidate, dtype=int), trajectory=traj))
+                candidate=np.array(ep.candidate, dtype=int), batch_id=self.batch_id,
+                timing={k: round(v, 6) for k, v in self._timing.items()}, trajectory=traj))
         return out
 
     def run(self, seeds: Sequence[int], max_steps: Optional[int] = None) -> list[EpisodeResult]:

@@ -145,9 +145,16 @@ class EpisodeResult:
             (real agents only).
         candidate: (S,) index of the reference candidate the planner chose each step
             (see :mod:`torchprobe.runner.reference`).
+        batch_id: which closed-loop batch ran it (episodes sharing one share ``timing``).
+        timing: wall time [s] of that whole batch by stage: observe_s, belief_s,
+            predict_s, plan_s (reference + planner), sim_s (env steps, rendering).
         trajectory: with ``record``: ego (S+1, 4), agents (S+1, N, 4), controls (S, 2)
             [a, ω] sent, in_target_lane (S+1,), fell_back (S,), info (S, N) Info^i
-            of the chosen plans; else None.
+            of the chosen plans, risk (S, N, K) each mode's peak risk along the chosen
+            plan, probs (S, N, K), pred_means (S, N, K, T, 2), pred_covs (S, N, K, T, 2, 2)
+            the predictions, plan (S, T+1, 4) the chosen plans, particles
+            (S+1, N, M, D) and log_weights (S+1, N, M) the belief after each update,
+            and with ``render`` frames (S+1, H, W, 3) uint8; else None.
     """
 
     scene: str
@@ -179,13 +186,24 @@ class EpisodeResult:
     phi_mean: np.ndarray
     phi2_ranking: list
     candidate: np.ndarray
+    batch_id: str = ""
+    timing: dict = field(default_factory=dict)
     trajectory: Optional[dict] = field(default=None, repr=False)
 
-    def to_dict(self, timing: bool = True) -> dict:
+    def to_dict(self, timing: bool = True, trajectory: bool = False) -> dict:
         """Plain JSON-able dict (arrays as lists, NaN as None). ``timing=False``
-        leaves out planner_ms and wall_s (for comparing runs)."""
-        d = asdict(self)
+        leaves out planner_ms, wall_s, batch_id and timing (for comparing runs);
+        the recorded trajectory only with ``trajectory=True`` (it can be large)."""
+        saved, self.trajectory = self.trajectory, None  # asdict would deep-copy the arrays
+        try:
+            d = asdict(self)
+        finally:
+            self.trajectory = saved
+        if trajectory:
+            d["trajectory"] = saved
+        else:
+            d.pop("trajectory")
         if not timing:
-            d.pop("planner_ms")
-            d.pop("wall_s")
+            for k in ("planner_ms", "wall_s", "batch_id", "timing"):
+                d.pop(k)
         return _jsonable(d)
