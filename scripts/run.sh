@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Set up (first time only) and run torchprobe's main job on the embedded default
-# config. Extra arguments go to `torchprobe demo`.
+# config: the lane-change scene A.2 with the probing planner in closed loop, which
+# leaves a dashboard, a GIF and a summary table under runs/. Extra arguments go to
+# `torchprobe run` (e.g. --scene A.1, --set planner.name=no_probing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh test,bench
-exec .venv/bin/torchprobe demo "$@"
+bash scripts/setup.sh
+exec .venv/bin/torchprobe run "$@"

@@ -1,8 +1,9 @@
-"""`torchprobe run`: a real closed-loop run writes its folder, results lines and config."""
+"""`torchprobe run`: a real closed-loop run writes its folder, results, summary, dashboard and GIF."""
 import json
 
 import pytest
 import yaml
+from PIL import Image
 
 from torchprobe.cli import main
 from torchprobe.run_command import parse_seeds
@@ -11,27 +12,40 @@ from torchprobe.run_command import parse_seeds
 def test_parse_seeds():
     assert parse_seeds("0") == [0]
     assert parse_seeds("0-2,10") == [0, 1, 2, 10]
-    with pytest.raises(ValueError, match="seeds"):
+    with pytest.raises(ValueError, match="expected N"):
         parse_seeds("a-3")
 
 
-def test_run_writes_results_and_config(tmp_path, capsys):
-    rc = main(["run", "--scene", "A.1", "--set", "iterations=2", "--set", "name=no_probing",
-               "--max-steps", "3", "--seeds", "0-1", "--out-dir", str(tmp_path)])
+def test_run_writes_results_config_and_report(tmp_path, capsys):
+    rc = main(["run", "--scene", "A.1", "--set", "planner.iterations=2", "--set", "planner.name=no_probing",
+               "--set", "planner.guesses=[warm]", "--max-steps", "3", "--seeds", "0-1", "--out-dir", str(tmp_path)])
     assert rc == 0
     (folder,) = list(tmp_path.iterdir())
     assert folder.name.startswith("A1__no_probing__0__")
-    lines = (folder / "results.jsonl").read_text().splitlines()
-    rows = [json.loads(line) for line in lines]
-    assert [r["seed"] for r in rows] == [0, 1]
+    rows = [json.loads(line) for line in (folder / "results.jsonl").read_text().splitlines()]
+    assert sorted(r["seed"] for r in rows) == [0, 1]
     assert all(r["steps"] == 3 and r["collision"] is False for r in rows)
     cfg = yaml.safe_load((folder / "config.yaml").read_text())
     assert cfg["planner"]["name"] == "no_probing" and cfg["planner"]["iterations"] == 2
-    assert "results.jsonl" in capsys.readouterr().out
+    assert cfg["scene"] == "A.1" and cfg["loop"]["predictor"] == "glk_speed"
+    out = capsys.readouterr().out
+    assert "results.jsonl" in out and "tensorboard --logdir" in out
+    assert "Success" in (folder / "summary.md").read_text()
+    gifs = list((folder / "tensorboard").rglob("*.gif"))
+    assert len(gifs) == 1  # video_episodes = 1: the first seed only
+    assert Image.open(gifs[0]).n_frames == 4
+    assert list((folder / "tensorboard").rglob("events.out.tfevents.*"))
+    assert {p.name for p in (folder / "figures").iterdir()} == {"trajectory.png", "risk.png", "phi2.png"}
 
 
 def test_run_rejects_unknown_key(tmp_path, capsys):
-    rc = main(["run", "--set", "iteratons=2", "--out-dir", str(tmp_path)])
+    rc = main(["run", "--set", "planner.iteratons=2", "--out-dir", str(tmp_path)])
     assert rc == 2
     assert "iterations" in capsys.readouterr().err  # did-you-mean names the right key
     assert not list(tmp_path.iterdir())
+
+
+def test_print_config_resolves_presets(capsys):
+    assert main(["run", "--config", "configs/scene_A3.yaml", "--print-config"]) == 0
+    cfg = yaml.safe_load(capsys.readouterr().out)
+    assert cfg["scene"] == "A.3" and cfg["planner"]["name"] == "probing"

@@ -92,7 +92,8 @@ class Planner:
 
     def plan(self, ego: EgoState, reference: Tensor, prediction: GaussianMixture,
              belief: Optional[ParticleBelief] = None, agents: Optional[AgentReference] = None,
-             warm_start: Optional[Tensor] = None, validate: bool = True) -> PlanResult:
+             warm_start: Optional[Tensor] = None, validate: bool = True,
+             candidate_cost: Optional[Tensor] = None) -> PlanResult:
         """Plan for every scene of the batch.
 
         Args:
@@ -104,6 +105,9 @@ class Planner:
             warm_start: (B, T, 2) previous solution already shifted one step
                 (:func:`torchprobe.planner.shift_controls`), used by the "warm" guess.
             validate: check all inputs first (raises ValueError naming the field).
+            candidate_cost: optional (B, C), added to each candidate's objective when
+                the best row is chosen (not optimised: it ranks the candidates, e.g.
+                by the progress a gap gives up, see :mod:`torchprobe.runner.reference`).
         """
         cfg = self.cfg
         oc = cfg.effective_objective()
@@ -120,6 +124,11 @@ class Planner:
         T = scene.horizon
         dtype, device = scene.state0.dtype, scene.state0.device
         G = len(cfg.guesses)
+        if candidate_cost is not None:
+            if validate and tuple(candidate_cost.shape) != (B, C):
+                raise ValueError(f"candidate_cost: expected shape {(B, C)}, got {tuple(candidate_cost.shape)}")
+            if validate and not bool(torch.isfinite(candidate_cost).all()):
+                raise ValueError("candidate_cost: contains NaN or Inf")
 
         # rows: scene-major, then candidate reference, then guess
         rows = repeat_scene(scene, C * G)
@@ -137,6 +146,8 @@ class Planner:
             if viol is not None:
                 # prefer feasible plans; among infeasible ones, the least violating
                 score = score + 1e6 * viol
+            if candidate_cost is not None:
+                score = score + candidate_cost.to(score).repeat_interleave(G, dim=1).reshape(-1)
             score = torch.where(torch.isfinite(score), score, torch.full_like(score, math.inf))
             chosen = score.view(B, C * G).argmin(dim=1)
             pick = torch.arange(B, device=device) * (C * G) + chosen

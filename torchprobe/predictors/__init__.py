@@ -1,6 +1,6 @@
 """Predictors: observed scene -> Gaussian mixture, one file each, found by name in ``PREDICTORS``.
 
-``make_predictor("glk")``, ``make_predictor("constant_velocity", num_modes=1)``,
+``make_predictor("glk")``, ``make_predictor("glk_speed")``, ``make_predictor("constant_velocity", num_modes=1)``,
 ``make_predictor("external", model=net)``; register your own with
 ``@register_predictor("mine")`` on a :class:`Predictor` subclass.
 """
@@ -11,6 +11,7 @@ from .base import (PREDICTORS, HistoryCheck, Predictor, PredictorConfig, Predict
                    check_history, fallback_prediction, make_predictor, register_predictor)
 from .constant_velocity import ConstantVelocityConfig, ConstantVelocityPredictor, constant_velocity_gaussian
 from .glk import GLKConfig, GLKPredictor, GLKState, fuse_gaussians
+from .speed_modes import SpeedModesConfig, SpeedModesPredictor, SpeedModesState
 from .lanes import Projection, Segments, interpolate_polyline, polyline_length, project_to_polyline, segments
 
 # Implementations added beside these register themselves on import; the learned
@@ -23,5 +24,6 @@ __all__ = [
     "GLKConfig", "GLKPredictor", "GLKState", "HistoryCheck", "Predictor", "PredictorConfig", "PredictorOutput",
     "Projection", "Segments", "build_config", "check_history", "constant_velocity_gaussian", "fallback_prediction",
     "fuse_gaussians", "interpolate_polyline", "make_predictor", "polyline_length", "project_to_polyline",
-    "register_predictor", "sanitize_observation", "segments", "trajectories_to_mixture",
+    "register_predictor", "sanitize_observation", "segments", "SpeedModesConfig", "SpeedModesPredictor",
+    "SpeedModesState", "trajectories_to_mixture",
 ]

@@ -104,12 +104,19 @@ class PredictorOutput:
             ``short_history``, ``stale``, ``non_finite``, ``invalid_output``,
             ``off_lane``, ``no_lane``.
         state: pass it to the next ``predict`` call (None for stateless predictors).
+        mode_log_likelihood: optional (B, N, K), log-likelihood of what was observed
+            now under each mode of the *previous* call's prediction, for predictors
+            whose modes differ in something other than the next position (e.g.
+            speed); the belief update uses it where ``mode_log_likelihood_mask
+            (B, N)`` is True, and the position one step ahead elsewhere.
     """
 
     mixture: GaussianMixture
     fallback: Tensor
     reason: dict[str, Tensor]
     state: Any = None
+    mode_log_likelihood: Optional[Tensor] = None
+    mode_log_likelihood_mask: Optional[Tensor] = None
 
 
 # --------------------------------------------------------------------------- history checks

@@ -27,12 +27,12 @@ Shapes: B scenes, N agent slots, M particles, D = 3, K modes, T steps.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Optional, Sequence
 
 import torch
 
 from ..behaviour import boltzmann_log_likelihood, reward_features
-from ..belief import init_belief, observation_log_likelihood, reweight, systematic_resample
+from ..belief import gaussian_log_pdf_2d, init_belief, observation_log_likelihood, reweight, systematic_resample
 from ..config import BeliefConfig, ObjectiveConfig
 from ..observation import KEEP, SceneObservation
 from ..predictors.lanes import interpolate_polyline, project_to_polyline, segments
@@ -104,7 +104,9 @@ def executed_ego_path(prev_plan_positions: Tensor, ego_now: Tensor) -> Tensor:
 
 
 def belief_log_likelihood(belief: ParticleBelief, prediction: GaussianMixture, agents: AgentReference,
-                          ego_path: Tensor, observed: Tensor, objective: ObjectiveConfig) -> Tensor:
+                          ego_path: Tensor, observed: Tensor, objective: ObjectiveConfig,
+                          mode_log_likelihood: Optional[Tensor] = None,
+                          mode_mask: Optional[Tensor] = None) -> Tensor:
     """log Σ_k p̂_k(φ_m) N(observed; μ_k(1), C_k(1)) per particle, (B, N, M).
 
     Args:
@@ -114,18 +116,27 @@ def belief_log_likelihood(belief: ParticleBelief, prediction: GaussianMixture, a
         ego_path: (B, T, 2) the ego's executed / planned positions over that horizon.
         observed: (B, N, 2) the agents' observed positions now (finite where used).
         objective: rationality λ, distance cap and dt of the ego's agent model.
+        mode_log_likelihood: (B, N, K) the predictor's own log-likelihood of the
+            observation under each previous mode (see ``PredictorOutput``), used
+            where ``mode_mask (B, N)`` holds instead of the position Gaussian.
     """
     pred = prediction.sanitized()
     b = objective.behaviour
     feats = reward_features(pred.means, ego_path, agents.speed, agents.path, objective.dt, b.distance_cap)
     log_p_hat = boltzmann_log_likelihood(feats, belief.particles, pred.probs, b.rationality)
     obs = torch.where(torch.isfinite(observed), observed, torch.zeros_like(observed))
-    return observation_log_likelihood(log_p_hat, obs, pred.means[:, :, :, 0], pred.covs[:, :, :, 0])
+    if mode_log_likelihood is None:
+        return observation_log_likelihood(log_p_hat, obs, pred.means[:, :, :, 0], pred.covs[:, :, :, 0])
+    log_obs = gaussian_log_pdf_2d(obs[:, :, None], pred.means[:, :, :, 0], pred.covs[:, :, :, 0])  # (B, N, K)
+    use = mode_mask[..., None] & torch.isfinite(mode_log_likelihood)
+    log_obs = torch.where(use, mode_log_likelihood.to(log_obs.dtype), log_obs)
+    return torch.logsumexp(log_p_hat + log_obs[:, :, None, :], dim=-1)
 
 
 def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: AgentReference, ego_path: Tensor,
                   observed: Tensor, observed_mask: Tensor, cfg: BeliefConfig, objective: ObjectiveConfig,
-                  generators: Sequence[torch.Generator]) -> tuple[ParticleBelief, BeliefStep]:
+                  generators: Sequence[torch.Generator], mode_log_likelihood: Optional[Tensor] = None,
+                  mode_mask: Optional[Tensor] = None) -> tuple[ParticleBelief, BeliefStep]:
     """One filter step: reweight by :func:`belief_log_likelihood`, then systematic
     resampling with jitter below the ESS threshold, scene by scene with its own
     generator (``generators[b]`` for row b).
@@ -135,7 +146,8 @@ def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: A
     """
     B, N, M, _ = belief.particles.shape
     mask = observed_mask & prediction.mask & torch.isfinite(observed).all(-1)
-    ll = belief_log_likelihood(belief, prediction, agents, ego_path, observed, objective)
+    ll = belief_log_likelihood(belief, prediction, agents, ego_path, observed, objective, mode_log_likelihood,
+                               mode_mask)
     ll = torch.where(mask[..., None] & torch.isfinite(ll), ll, torch.zeros_like(ll))
     post = reweight(belief, ll, mask)
     ess = torch.exp(-torch.logsumexp(2.0 * post.log_weights, dim=-1))
@@ -151,3 +163,26 @@ def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: A
     resampled = torch.cat(res) if B else torch.zeros(0, N, dtype=torch.bool)
     return out, BeliefStep(log_likelihood=ll, updated=mask, resampled=resampled, ess=ess)
 
+
+
+def belief_mode_probs(belief: ParticleBelief, prediction: GaussianMixture, agents: AgentReference,
+                      ego_path: Tensor, objective: ObjectiveConfig) -> Tensor:
+    """The belief's mode probabilities for the ego's planned motion, (B, N, K):
+
+        p̃_k = Σ_m w_m p̂_k(φ_m),   p̂_k(φ) = p_k exp(λ R_k(φ)) / Σ_j p_j exp(λ R_j(φ))
+
+    (the Boltzmann model of DESIGN.md item 7 averaged over the posterior), with
+    ``ego_path (B, T, 2)`` the motion the ego intends (the previous plan, shifted).
+    Why: the safety term weighs each mode by its probability; the predictor's
+    own p_k only knows the agents' past, the belief also knows how this driver
+    reacts to the ego (a defensive one's yielding mode gains probability when
+    the ego noses in). Rows of padding agents keep the predictor's probabilities.
+    """
+    pred = prediction.sanitized()
+    b = objective.behaviour
+    feats = reward_features(pred.means, ego_path, agents.speed, agents.path, objective.dt, b.distance_cap)
+    log_p_hat = boltzmann_log_likelihood(feats, belief.particles, pred.probs, b.rationality)  # (B, N, M, K)
+    w = torch.softmax(belief.log_weights, dim=-1)[..., None]
+    probs = (w * torch.exp(log_p_hat)).sum(-2)
+    probs = probs / probs.sum(-1, keepdim=True).clamp_min(torch.finfo(probs.dtype).tiny)
+    return torch.where(pred.mask[..., None], probs, pred.probs)

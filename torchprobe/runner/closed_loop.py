@@ -45,9 +45,11 @@ from ..observation import AgentLanes, SceneObservation
 from ..planner import Planner, PlanResult, braking_plan, shift_controls
 from ..predictors import Predictor, make_predictor
 from ..types import EgoState
-from .belief_update import agent_reference, executed_ego_path, initial_belief, update_belief
+from .belief_update import (agent_reference, belief_mode_probs, executed_ego_path, initial_belief,
+                            update_belief)
 from .metrics import EpisodeResult, episode_metrics
-from .reference import ReferenceConfig, build_reference
+from .config import LoopConfig
+from .reference import ReferenceConfig, build_reference, candidate_costs
 
 Tensor = torch.Tensor
 
@@ -147,13 +149,19 @@ class ClosedLoop:
             one); default ``Planner(planner_cfg)``.
         record: keep the trajectories in each result.
         render: with ``record``, keep an ``rgb_array`` frame per step (for videos).
+        mode_probs: which mode probabilities the planner weighs the modes by:
+            "belief" (:func:`belief_mode_probs`: the predictor's probabilities
+            reweighted by how the believed φ react to the ego's intended motion),
+            "predictor" (as predicted), or "auto": belief for the planners that
+            keep a belief (probing, no_probing), predictor for cc_mpc (its
+            chance constraints are the paper's, on the predicted probabilities).
     """
 
     def __init__(self, scenes: str | Sequence[str], planner_cfg: Optional[PlannerConfig] = None,
                  predictor: str | Predictor = "glk", belief_cfg: Optional[BeliefConfig] = None,
                  reference_cfg: Optional[ReferenceConfig] = None, env_overrides: Optional[dict] = None,
                  history_length: int = 10, dtype=torch.float32, device="cpu", planner: Any = None,
-                 record: bool = True, render: bool = False):
+                 record: bool = True, render: bool = False, mode_probs: str = "auto"):
         self.scenes = [scenes] if isinstance(scenes, str) else list(scenes)
         self.planner = planner if planner is not None else Planner(planner_cfg or PlannerConfig())
         self.cfg: PlannerConfig = getattr(self.planner, "cfg", planner_cfg or PlannerConfig())
@@ -171,6 +179,9 @@ class ClosedLoop:
         self.dtype, self.device = dtype, device
         self.record = record
         self.render = bool(render and record)
+        if mode_probs not in ("auto", "belief", "predictor"):
+            raise ValueError(f"mode_probs: expected 'auto', 'belief' or 'predictor', got {mode_probs!r}")
+        self._belief_probs = mode_probs == "belief" or (mode_probs == "auto" and self.cfg.name != "cc_mpc")
         self.batch_id = ""
         self.episodes: list[_Episode] = []
         self.max_steps: Optional[int] = None
@@ -222,7 +233,7 @@ class ClosedLoop:
         self._pred_state = self.predictor.init_state(B, N, self.device, self.dtype)
         self._belief = initial_belief(self.belief_cfg, N, [e.generator for e in self.episodes], self.dtype,
                                       self.device)
-        self._prev_pred = self._prev_agents = self._prev_path = self._warm = None
+        self._prev_pred = self._prev_agents = self._prev_path = self._warm = self._chosen = None
 
     @staticmethod
     def _record_info(ep: _Episode, info: dict, N: int) -> None:
@@ -251,6 +262,7 @@ class ClosedLoop:
         self._prev_agents = take_rows(self._prev_agents, idx)
         self._prev_path = take_rows(self._prev_path, idx)
         self._warm = take_rows(self._warm, idx)
+        self._chosen = take_rows(self._chosen, idx)
 
     def step(self) -> bool:
         """One control step for every running episode; False once all have ended."""
@@ -261,12 +273,17 @@ class ClosedLoop:
         obs = to_observation(stack_observations([observe(ep.env.unwrapped, ep.history) for ep in eps]),
                              self.dtype, self.device)
         tick = self._lap("observe_s", tick)
+        # predict first (every row, ended ones too): a predictor's output may carry the
+        # likelihood of this observation under its previous modes, for the belief
+        out = self.predictor(obs, self._pred_state)
+        tick = self._lap("predict_s", tick)
         if self._prev_pred is not None:
             observed = obs.current[..., :2]
             seen = obs.agent_mask & obs.history_mask[:, :, -1]
             path = executed_ego_path(self._prev_path, obs.ego[:, :2])
             self._belief, _ = update_belief(self._belief, self._prev_pred, self._prev_agents, path, observed, seen,
-                                            self.belief_cfg, self.objective, [ep.generator for ep in eps])
+                                            self.belief_cfg, self.objective, [ep.generator for ep in eps],
+                                            out.mode_log_likelihood, out.mode_log_likelihood_mask)
         mean, _ = posterior_mean_cov(self._belief)
         for i, ep in enumerate(eps):
             ep.phi.append(mean[i].detach().cpu().double().numpy())
@@ -275,10 +292,13 @@ class ClosedLoop:
                 ep.extra["log_weights"].append(self._belief.log_weights[i].detach().cpu().numpy())
         tick = self._lap("belief_s", tick)
 
+        self._pred_state = out.state
+        mixture = out.mixture
         keep = [i for i, ep in enumerate(eps) if not ep.done]
         if len(keep) < len(eps):
+            idx = torch.tensor(keep, dtype=torch.long)
             self._drop(keep)
-            obs = take_rows(obs, torch.tensor(keep, dtype=torch.long))
+            obs, mixture = take_rows(obs, idx), take_rows(mixture, idx)
             eps = [eps[i] for i in keep]
         if not eps:
             self._wall = time.perf_counter() - self._t0
@@ -286,9 +306,6 @@ class ClosedLoop:
 
         oc = self.objective
         T, dt = oc.horizon, oc.dt
-        out = self.predictor(obs, self._pred_state)
-        self._pred_state = out.state
-        tick = self._lap("predict_s", tick)
         kw = dict(dtype=self.dtype, device=self.device)
         v_bar = torch.tensor([ep.v_bar for ep in eps], **kw)
         lane_y = torch.tensor([ep.lane_y for ep in eps], **kw)
@@ -304,8 +321,16 @@ class ClosedLoop:
                                     origin_y if rc.hold == "origin" else None, align)
         ego = EgoState(obs.ego)
 
-        result: PlanResult = self.planner.plan(ego, reference, out.mixture, self._belief, agents_ref,
-                                               warm_start=self._warm)
+        if self._belief_probs:
+            mixture = dataclasses.replace(mixture, probs=belief_mode_probs(
+                self._belief, mixture, agents_ref, self._intended_path(obs.ego, T, dt), oc))
+        cand_cost = None
+        if reference.dim() == 4 and (rc.progress_weight > 0 or rc.switch_cost > 0):
+            plain_end = obs.ego[:, 0] + speed * (T * dt)
+            cand_cost = candidate_costs(reference, plain_end, self._chosen, rc)
+        extra = {} if cand_cost is None else {"candidate_cost": cand_cost}
+        result: PlanResult = self.planner.plan(ego, reference, mixture, self._belief, agents_ref,
+                                               warm_start=self._warm, **extra)
         self._planner_ms.append(1000.0 * (time.perf_counter() - tick))
         tick = self._lap("plan_s", tick)
 
@@ -318,12 +343,13 @@ class ClosedLoop:
             states = torch.where(bad[:, None, None], fb_x, states)
             fell_back |= bad.cpu().numpy()
         G = len(self.cfg.guesses)
-        chosen = result.diagnostics.chosen.detach().cpu().numpy() // max(G, 1)
+        chosen_t = result.diagnostics.chosen.detach() // max(G, 1)
+        chosen = chosen_t.cpu().numpy()
         info = result.diagnostics.info_per_agent.detach().cpu().double().numpy()
         violation = result.diagnostics.constraint_violation.detach().cpu().double().numpy()
         u0 = controls[:, 0].detach().cpu().double().numpy()
         if self.record:
-            mix = out.mixture
+            mix = mixture
             rec = dict(risk=result.diagnostics.risk.detach().amax(-1), probs=mix.probs.detach(),
                        pred_means=mix.means.detach(), pred_covs=mix.covs.detach(), plan=states)
             rec = {k: v.cpu().numpy() for k, v in rec.items()}
@@ -356,11 +382,23 @@ class ClosedLoop:
         self._lap("sim_s", tick)
 
         self._warm = shift_controls(controls)
-        self._prev_pred = out.mixture
+        self._chosen = chosen_t
+        self._prev_pred = mixture
         self._prev_agents = agents_ref
         self._prev_path = states[:, 1:, :2]
         self._t += 1
         return True
+
+    def _intended_path(self, ego: Tensor, horizon: int, dt: float) -> Tensor:
+        """(B, T, 2) where the ego means to be at t = 1..T from now: the previous plan
+        shifted by one step (translated to the ego's position; its last step
+        extrapolated), or constant velocity at the first step."""
+        if self._prev_path is None:
+            t = torch.arange(1, horizon + 1, dtype=ego.dtype, device=ego.device) * dt
+            head = torch.stack([torch.cos(ego[:, 2]), torch.sin(ego[:, 2])], -1)
+            return ego[:, None, :2] + (ego[:, 3, None] * t)[..., None] * head[:, None]
+        path = executed_ego_path(self._prev_path, ego[:, :2])
+        return torch.cat([path[:, 1:], 2 * path[:, -1:] - path[:, -2:-1]], dim=1)
 
     def _lap(self, key: str, since: float) -> float:
         now = time.perf_counter()
@@ -387,7 +425,8 @@ class ClosedLoop:
                 S = ep.steps
                 traj = dict(ego=ego, agents=agents[:, : ep.num_agents],
                             controls=np.stack(ep.controls) if S else np.zeros((0, 2)),
-                            in_target_lane=np.array(ep.in_lane), fell_back=np.array(ep.fell_back, dtype=bool),
+                            in_target_lane=np.array(ep.in_lane), crashed=np.array(ep.crashed, dtype=bool),
+                            fell_back=np.array(ep.fell_back, dtype=bool),
                             info=np.stack(ep.info)[:, : ep.num_agents] if S else np.zeros((0, ep.num_agents)))
                 n = ep.num_agents
                 for k, v in ep.extra.items():
@@ -405,7 +444,8 @@ class ClosedLoop:
                 min_distance=m["min_distance"], fallbacks=ep.fallbacks,
                 constraint_violation=max(ep.violation, default=0.0), planner_ms=ms, wall_s=wall,
                 agent_phi=ep.agent_phi, agent_defensive=ep.agent_defensive, phi_mean=phi, phi2_ranking=ranking,
-                candidate=np.array(ep.candidate, dtype=int), batch_id=self.batch_id,
+                candidate=np.array(ep.candidate, dtype=int), dt=self.objective.dt, target_lane_y=ep.lane_y,
+                origin_lane_y=ep.origin_y, lane_width=ep.lane_width, batch_id=self.batch_id,
                 timing={k: round(v, 6) for k, v in self._timing.items()}, trajectory=traj))
         return out
 
@@ -426,9 +466,14 @@ def run_episodes(scene: str | Sequence[str], planner_cfg: PlannerConfig, predict
                  seeds: Sequence[int] = (0,), belief_cfg: Optional[BeliefConfig] = None,
                  max_steps: Optional[int] = None, record: bool = True,
                  reference_cfg: Optional[ReferenceConfig] = None, env_overrides: Optional[dict] = None,
-                 batch_size: Optional[int] = None, dtype=torch.float32, device="cpu") -> list[EpisodeResult]:
+                 batch_size: Optional[int] = None, dtype=torch.float32, device="cpu",
+                 render: bool = False, mode_probs: str = "auto",
+                 loop: Optional[LoopConfig] = None) -> list[EpisodeResult]:
     """Run one episode per seed of ``scene`` (or of each scene, one per seed) in
     closed loop, ``batch_size`` episodes per batch (None: all at once).
+
+    ``loop`` (a :class:`LoopConfig`), when given, sets the predictor, belief,
+    reference, mode probabilities and history length instead of the arguments.
 
     Returns the results in the order of the seeds.
     """
@@ -437,9 +482,14 @@ def run_episodes(scene: str | Sequence[str], planner_cfg: PlannerConfig, predict
     if len(scenes) != len(seeds):
         raise ValueError(f"scene: expected one scene or {len(seeds)} (one per seed), got {len(scenes)}")
     step = batch_size or max(len(seeds), 1)
+    history_length = 10
+    if loop is not None:
+        predictor, belief_cfg, reference_cfg = loop.predictor, loop.belief, loop.reference
+        mode_probs, history_length = loop.mode_probs, loop.history_length
     out: list[EpisodeResult] = []
     for k in range(0, len(seeds), step):
-        loop = ClosedLoop(scenes[k:k + step], planner_cfg, predictor, belief_cfg, reference_cfg, env_overrides,
-                          dtype=dtype, device=device, record=record)
-        out.extend(loop.run(seeds[k:k + step], max_steps))
+        runner = ClosedLoop(scenes[k:k + step], planner_cfg, predictor, belief_cfg, reference_cfg, env_overrides,
+                            history_length=history_length, dtype=dtype, device=device, record=record, render=render,
+                            mode_probs=mode_probs)
+        out.extend(runner.run(seeds[k:k + step], max_steps))
     return out

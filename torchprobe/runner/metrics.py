@@ -145,11 +145,13 @@ class EpisodeResult:
             (real agents only).
         candidate: (S,) index of the reference candidate the planner chose each step
             (see :mod:`torchprobe.runner.reference`).
+        dt: [s] control step; target_lane_y / origin_lane_y [m]: centre lines of the
+            target lane and of the lane the ego started in; lane_width [m].
         batch_id: which closed-loop batch ran it (episodes sharing one share ``timing``).
         timing: wall time [s] of that whole batch by stage: observe_s, belief_s,
             predict_s, plan_s (reference + planner), sim_s (env steps, rendering).
         trajectory: with ``record``: ego (S+1, 4), agents (S+1, N, 4), controls (S, 2)
-            [a, ω] sent, in_target_lane (S+1,), fell_back (S,), info (S, N) Info^i
+            [a, ω] sent, in_target_lane (S+1,), crashed (S+1,), fell_back (S,), info (S, N) Info^i
             of the chosen plans, risk (S, N, K) each mode's peak risk along the chosen
             plan, probs (S, N, K), pred_means (S, N, K, T, 2), pred_covs (S, N, K, T, 2, 2)
             the predictions, plan (S, T+1, 4) the chosen plans, particles
@@ -186,6 +188,10 @@ class EpisodeResult:
     phi_mean: np.ndarray
     phi2_ranking: list
     candidate: np.ndarray
+    dt: float = 0.1
+    target_lane_y: float = math.nan
+    origin_lane_y: float = math.nan
+    lane_width: float = math.nan
     batch_id: str = ""
     timing: dict = field(default_factory=dict)
     trajectory: Optional[dict] = field(default=None, repr=False)

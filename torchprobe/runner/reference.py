@@ -73,8 +73,18 @@ class ReferenceConfig:
     slot_spacing: float = 10.0  # [m] centre distance of the slots behind the last / ahead of the first vehicle
     max_speed: float = 15.0  # [m/s] candidate reference speeds are clipped to [0, max_speed]
     lane_tolerance: float = 2.0  # [m] a vehicle counts as in the target lane within this of its centre
+    # Ranking the candidates (added to each candidate's objective when the planner
+    # picks one, see candidate_costs): each candidate's reference tracks itself
+    # equally well, so without a price on the progress a gap gives up, a gap far
+    # behind (slow down, nobody behind it) always looks safest; and without a price
+    # on switching, the choice flips with every small change of the costs.
+    progress_weight: float = 0.0  # [cost / m] per metre the candidate ends behind the plain reference
+    switch_cost: float = 0.0  # [cost] for choosing another candidate than at the last step
 
     def __post_init__(self):
+        for name in ("progress_weight", "switch_cost"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"reference.{name}: expected a value >= 0, got {getattr(self, name)}")
         for name in ("lateral_time", "approach_time", "approach_speed", "align_distance", "slot_spacing",
                      "max_speed", "lane_tolerance"):
             if not getattr(self, name) > 0:
@@ -232,3 +242,21 @@ def build_reference(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon:
     if cfg.candidates == "lane" or agents.shape[1] == 0:
         return lane_reference(state0, horizon, dt, speed, lane_y, cfg.lateral_time)
     return gap_references(state0, agents, agent_mask, horizon, dt, lane_y, cfg, speed, origin_y, align_distance)[0]
+
+
+def candidate_costs(reference: Tensor, plain_end_x: Tensor, previous: Optional[Tensor], cfg: ReferenceConfig) -> Tensor:
+    """Selection cost per candidate (B, C): ``progress_weight`` per metre that the
+    candidate's reference ends behind ``plain_end_x (B,)`` (the plain reference's x
+    at t = T), plus ``switch_cost`` for every candidate other than ``previous (B,)``
+    (the index chosen at the last step; None at the first step).
+
+    Args:
+        reference: (B, C, T+1, 4) candidates from :func:`gap_references`.
+    """
+    lost = (plain_end_x[:, None] - reference[:, :, -1, 0]).clamp_min(0.0)
+    cost = cfg.progress_weight * lost
+    if previous is not None and cfg.switch_cost > 0:
+        C = reference.shape[1]
+        other = torch.arange(C, device=reference.device)[None] != previous.to(reference.device)[:, None]
+        cost = cost + cfg.switch_cost * other.to(cost.dtype)
+    return cost

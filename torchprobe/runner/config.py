@@ -1,0 +1,40 @@
+"""The closed loop's own settings (beside the planner's), as one frozen config.
+
+Used by ``torchprobe run`` (:class:`torchprobe.run_command.RunConfig`) and
+``torchprobe eval`` (:class:`torchprobe.evaluation.config.EvalConfig`) under the
+key ``loop``; ``--set loop.reference.progress_weight=2`` overrides a field.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from ..config import BeliefConfig, ConfigError
+from .reference import ReferenceConfig
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """How the closed loop turns observations into the planner's inputs.
+
+    predictor: a registered predictor name. ``glk_speed`` (GLK's lane path with
+        yield / hold / close-up speed modes) by default: its modes differ in
+        what reveals a driver's φ in these scenes, so the belief can learn.
+    history_length: H, observed steps given to the predictor.
+    mode_probs: the mode probabilities the planner weighs modes by (see
+        :class:`torchprobe.runner.closed_loop.ClosedLoop`): auto / belief / predictor.
+    belief: the particle belief's prior and filter.
+    reference: the ego's reference and its gap candidates.
+    """
+
+    predictor: str = "glk_speed"
+    history_length: int = 10
+    mode_probs: Literal["auto", "belief", "predictor"] = "auto"
+    belief: BeliefConfig = field(default_factory=BeliefConfig)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+
+    def check(self, path: str) -> None:
+        if not self.predictor.strip():
+            raise ConfigError(f"{path}.predictor: expected a predictor name, got {self.predictor!r}")
+        if self.history_length < 2:
+            raise ConfigError(f"{path}.history_length: expected an integer >= 2, got {self.history_length}")
