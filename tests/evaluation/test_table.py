@@ -1,0 +1,192 @@
+"""torchprobe.evaluation.table on hand-built episode rows: exact rates, intervals
+and paired tests against direct stats/scipy calls, and the renderings."""
+from __future__ import annotations
+
+import csv
+import io
+import json
+
+import pytest
+from scipy import stats as st
+
+from torchprobe.evaluation import stats
+from torchprobe.evaluation.table import INTERSECTION_METRICS, LANE_CHANGE_METRICS, Metric, summarize
+
+SEEDS = 20
+# successes per planner: seeds < k succeed (so pairs are nested and hand-countable)
+SUCCESSES = {"probing": 19, "no_probing": 15, "cc_mpc": 12}
+R = 2000  # bootstrap resamples: enough for the tests, fast on shared cores
+
+
+def _row(planner: str, seed: int) -> dict:
+    ok = seed < SUCCESSES[planner]
+    off = {"probing": 0.0, "no_probing": 0.3, "cc_mpc": 0.7}[planner]
+    return {
+        "scene": "MC", "seed": seed, "planner": planner, "predictor": "gt",
+        "success": ok, "collision": (not ok) and seed % 2 == 0,
+        # NaN stored as None, as EpisodeResult.to_dict writes it
+        # paired differences grow with the seed: distinct, so scipy's wilcoxon is
+        # exact and fast (ties are covered in test_stats)
+        "time_to_merge": (5.0 + 0.1 * seed + off * (1 + 0.01 * seed * seed)) if ok else None,
+        "gap_ahead": (8.0 + 0.05 * seed * seed - off * (1 + 0.02 * seed)) if ok else None,
+        "gap_behind": (6.0 + (seed % 5) - off) if ok else None,
+        "mean_speed": 7.0 + 0.01 * seed + 0.1 * off * (seed % 3),
+        "mean_jerk": 0.4 + 0.02 * seed + 0.2 * off * (1 + 0.03 * seed),
+        "mean_angular_jerk": 0.05 + 0.001 * seed,
+        "fallbacks": 0, "planner_ms": 12.0, "agent_phi": [[0.1, 0.2, 0.3]],
+    }
+
+
+@pytest.fixture(scope="module")
+def rows() -> list[dict]:
+    # shuffled planner order on purpose: columns must not follow row order
+    return [_row(p, s) for s in range(SEEDS) for p in ("probing", "cc_mpc", "no_probing")]
+
+
+@pytest.fixture(scope="module")
+def table(rows):
+    return summarize(rows, LANE_CHANGE_METRICS, resamples=R)
+
+
+def _by(rows, planner, key):
+    return [r[key] for r in sorted((r for r in rows if r["planner"] == planner), key=lambda r: r["seed"])]
+
+
+def test_columns_rates_and_wilson(table):
+    assert table.planners == ("cc_mpc", "no_probing", "probing")
+    for p, k in SUCCESSES.items():
+        s = table.cells[(p, "success")]
+        assert (s.n, s.successes, s.rate) == (SEEDS, k, k / SEEDS)
+        ci = st.binomtest(k, SEEDS).proportion_ci(method="wilson")
+        assert (s.lo, s.hi) == stats.wilson_interval(k, SEEDS)
+        assert s.lo == pytest.approx(ci.low) and s.hi == pytest.approx(ci.high)
+        c = table.cells[(p, "collision")]
+        assert c.successes == sum(1 for seed in range(k, SEEDS) if seed % 2 == 0)
+    assert table.n_episodes == {"cc_mpc": 20, "no_probing": 20, "probing": 20}
+
+
+def test_means_skip_none(table, rows):
+    for p, k in SUCCESSES.items():
+        s = table.cells[(p, "time_to_merge")]
+        vals = [v for v in _by(rows, p, "time_to_merge") if v is not None]
+        assert s.n == k == len(vals)
+        assert s.mean == pytest.approx(sum(vals) / k)
+        assert (s.mean, s.lo, s.hi) == stats.mean_interval(vals, resamples=R)
+        assert table.cells[(p, "mean_speed")].n == SEEDS
+
+
+def test_paired_tests_match_scipy(table, rows):
+    for b in ("cc_mpc", "no_probing"):
+        t = table.paired[(b, "success")]
+        # nested successes: probing-only pairs are seeds k_b..18, never the other way
+        a_only = SUCCESSES["probing"] - SUCCESSES[b]
+        assert (t.a_only, t.b_only, t.n_pairs) == (a_only, 0, SEEDS)
+        assert t.p == pytest.approx(st.binomtest(a_only, a_only, 0.5).pvalue)
+        for key in ("time_to_merge", "gap_ahead", "mean_jerk"):
+            xa, xb = _by(rows, "probing", key), _by(rows, b, key)
+            d = [x - y for x, y in zip(xa, xb) if x is not None and y is not None]
+            t = table.paired[(b, key)]
+            assert t.test == "wilcoxon" and t.n_pairs == len(d)
+            assert t.p == pytest.approx(st.wilcoxon(d).pvalue, rel=1e-12)
+            assert t.difference == pytest.approx(sum(d) / len(d))
+    assert ("probing", "success") not in table.paired
+    assert table.unmatched == {"cc_mpc": (0, 0), "no_probing": (0, 0)}
+
+
+def test_markdown_content_and_determinism(table, rows):
+    md = table.to_markdown()
+    for p in table.planners:
+        assert p in md
+    for m in LANE_CHANGE_METRICS:
+        assert m.label in md
+    lo, hi = stats.wilson_interval(19, 20)
+    assert f"| 95.0 % [{100 * lo:.1f}, {100 * hi:.1f}] |" in md
+    assert "95.0 % [76.4, 99.1]" in md
+    t = table.cells[("probing", "time_to_merge")]
+    assert f"{t.mean:.2f} [{t.lo:.2f}, {t.hi:.2f}]" in md
+    assert "vs cc_mpc" in md and "vs no_probing" in md
+    assert "McNemar" in md and "Wilcoxon" in md and "Wilson" in md and "bootstrap" in md
+    assert "probing 20" in md  # n per planner in the footnote
+    assert "(7:0)" in md  # probing-only : cc_mpc-only successes
+    assert summarize(rows, resamples=R).to_markdown() == md
+
+
+def test_csv_round_trip(table):
+    parsed = list(csv.DictReader(io.StringIO(table.to_csv())))
+    recs = table.records()
+    assert len(parsed) == len(recs) == 3 * len(LANE_CHANGE_METRICS) + 2 * len(LANE_CHANGE_METRICS)
+    for got, want in zip(parsed, recs):
+        for k, v in want.items():
+            if v is None:
+                assert got[k] == ""
+            elif isinstance(v, float):
+                assert float(got[k]) == v  # repr: exact
+            else:
+                assert got[k] == str(v)
+    summ = [r for r in parsed if r["row"] == "summary"]
+    assert {r["planner"] for r in summ} == set(table.planners)
+    paired = [r for r in parsed if r["row"] == "paired"]
+    assert {(r["planner"], r["baseline"]) for r in paired} == {("probing", "cc_mpc"), ("probing", "no_probing")}
+
+
+def test_to_dict_is_json(table):
+    d = json.loads(json.dumps(table.to_dict(), allow_nan=False))
+    assert d["planners"] == list(table.planners) and d["reference"] == "probing"
+    assert len(d["records"]) == len(table.records())
+
+
+def test_single_planner_has_no_paired_section(rows):
+    t = summarize([r for r in rows if r["planner"] == "cc_mpc"], resamples=R)
+    assert t.planners == ("cc_mpc",) and not t.paired and t.reference is None
+    md = t.to_markdown()
+    assert "Paired" not in md and "McNemar" not in md
+    assert all(r["row"] == "summary" for r in t.records())
+
+
+def test_missing_key_is_dash_and_intersection_preset(rows):
+    t = summarize(rows, INTERSECTION_METRICS, resamples=R)
+    for p in t.planners:
+        assert t.cells[(p, "time_to_cross")].n == 0
+        assert t.cell_text(p, INTERSECTION_METRICS[2]) == "–"
+    assert "| Time to cross (s) ↓ | – | – | – |" in t.to_markdown()
+    assert t.paired[("cc_mpc", "time_to_cross")].n_pairs == 0
+
+
+def test_planner_order_selection_and_unknown(rows):
+    extra = [dict(r, planner="random") for r in rows if r["planner"] == "cc_mpc"]
+    t = summarize(extra + rows, resamples=R)
+    assert t.planners == ("cc_mpc", "no_probing", "probing", "random")
+    t = summarize(rows, planners=["probing", "cc_mpc"], resamples=R)
+    assert t.planners == ("probing", "cc_mpc") and t.baselines == ("cc_mpc",)
+    with pytest.raises(ValueError, match="nonexistent") as e:
+        summarize(rows, planners=["probing", "nonexistent"])
+    assert "cc_mpc" in str(e.value)
+
+
+def test_unmatched_episodes_are_counted_and_ignored(rows):
+    # cc_mpc lacks seeds 0-4 and has an extra seed 99
+    sub = [r for r in rows if not (r["planner"] == "cc_mpc" and r["seed"] < 5)]
+    sub.append(dict(_row("cc_mpc", 19), seed=99))
+    t = summarize(sub, resamples=R)
+    assert t.unmatched["cc_mpc"] == (5, 1) and t.unmatched["no_probing"] == (0, 0)
+    assert t.n_episodes["cc_mpc"] == 16
+    s = t.paired[("cc_mpc", "success")]
+    assert s.n_pairs == 15 and (s.a_only, s.b_only) == (7, 0)
+    assert "cc_mpc 5/1" in t.to_markdown()
+
+
+def test_duplicate_episode_and_bad_metric(rows):
+    with pytest.raises(ValueError, match="more than one row"):
+        summarize(rows + [_row("probing", 3)], resamples=R)
+    with pytest.raises(ValueError, match="'success' of planner 'cc_mpc'"):
+        summarize([dict(r, success=0.5) if r["planner"] == "cc_mpc" else r for r in rows], resamples=R)
+    with pytest.raises(ValueError, match="kind"):
+        Metric("x", "X", kind="median")
+
+
+def test_t_method(rows):
+    t = summarize(rows, method="t")
+    vals = [v for v in _by(rows, "cc_mpc", "gap_behind") if v is not None]
+    s = t.cells[("cc_mpc", "gap_behind")]
+    assert (s.mean, s.lo, s.hi) == stats.mean_interval(vals, method="t")
+    assert "Student t" in t.to_markdown()

@@ -1,0 +1,354 @@
+"""Matplotlib figures of closed-loop results (Agg backend; each returns a Figure).
+
+- :func:`metric_bars`: one panel per metric, one bar per planner with its 95 %
+  interval (from the long-format rows of ``EvalTable.to_dict()["records"]``).
+- :func:`trajectory_plot`: top view of one episode with the agents' predicted
+  modes (1-σ ellipses) and the ego's plan at chosen steps.
+- :func:`risk_figure`: each mode's peak risk along the chosen plan vs time
+  (paper Fig. 2).
+- :func:`phi2_figure`: posterior mean ± 1 std of the safety weight φ₂ per
+  vehicle vs time, true φ₂ dashed (paper Fig. 4).
+
+``result`` arguments are :class:`~torchprobe.runner.metrics.EpisodeResult`
+objects (or anything with the same attributes); the trajectory arrays are those
+its docstring lists (S steps, N agents, K modes, T horizon, M particles). Agent
+index i is drawn as "vehicle i+1" (agent 0 = the trailing vehicle). Times are
+in seconds at ``dt`` (0.1 s). Needs the ``plots`` extra (matplotlib).
+"""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Any, Mapping, Optional, Sequence, Union
+
+import numpy as np
+
+#: highway-env's lane change road: three lanes 4 m wide, centred at y = 0, 4, 8 m.
+LANE_CENTERS = (0.0, 4.0, 8.0)
+LANE_WIDTH = 4.0
+ROW_KEYS = ("planner", "metric", "value", "lo", "hi", "n")  # "label" optional (defaults to metric)
+
+
+def _plt():
+    try:
+        # Bare Figures (no pyplot) always render with Agg and leave the user's backend alone.
+        from matplotlib.figure import Figure
+        from matplotlib.patches import Ellipse
+    except ImportError as e:
+        raise ImportError("torchprobe.report.figures needs matplotlib: pip install torchprobe[plots]") from e
+    return Figure, Ellipse
+
+
+def _figure(figsize):
+    Figure, _ = _plt()
+    # Not pyplot: nothing registered globally, garbage-collected when dropped.
+    return Figure(figsize=figsize, layout="constrained")
+
+
+def save(fig, path: Union[str, Path], dpi: int = 120) -> Path:
+    """Write ``fig`` as PNG at ``dpi`` (parent folders created) and release it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi, format="png")
+    plt = sys.modules.get("matplotlib.pyplot")
+    if plt is not None:  # a figure made with pyplot stays registered until closed
+        plt.close(fig)
+    return path
+
+
+def _colors(n: int) -> list:
+    cycle = ["tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan"]
+    return [cycle[i % len(cycle)] for i in range(n)]
+
+
+def _f(v) -> float:
+    return math.nan if v is None else float(v)
+
+
+# --------------------------------------------------------------------------- metric bars
+
+
+def metric_bars(table_rows: Sequence[Mapping[str, Any]], metrics: Optional[Sequence[str]] = None,
+                planners: Optional[Sequence[str]] = None, ncols: int = 4):
+    """Per metric a panel with one bar per planner and its interval as error bars.
+
+    Args:
+        table_rows: long-format dicts ``{"planner", "metric", "label", "value",
+            "lo", "hi", "n"}`` (``label`` optional; None values allowed: no bar /
+            no error bar). Rows with a ``row`` key other than "summary" (the
+            paired tests of ``EvalTable.records()``) are skipped.
+        metrics: metric keys to draw, in order (default: all, in order of first
+            appearance); planners likewise.
+        ncols: panels per row.
+    """
+    rows = []
+    for i, r in enumerate(table_rows):
+        if not isinstance(r, Mapping):
+            raise TypeError(f"table_rows[{i}]: expected a dict, got {type(r).__name__}")
+        missing = [k for k in ROW_KEYS if k not in r]
+        if missing:
+            raise KeyError(f"table_rows[{i}]: missing key {missing[0]!r} (needs {', '.join(ROW_KEYS)})")
+        if r.get("row", "summary") != "summary":
+            continue
+        try:
+            vals = {k: _f(r[k]) for k in ("value", "lo", "hi")}
+        except (TypeError, ValueError):
+            bad = next(k for k in ("value", "lo", "hi") if not _is_num(r[k]))
+            raise ValueError(f"table_rows[{i}]: key {bad!r} must be a number or None, got {r[bad]!r}") from None
+        rows.append(dict(planner=str(r["planner"]), metric=str(r["metric"]), label=str(r.get("label") or r["metric"]),
+                         n=r["n"], **vals))
+    metric_keys = list(metrics) if metrics is not None else list(dict.fromkeys(r["metric"] for r in rows))
+    planner_keys = list(planners) if planners is not None else list(dict.fromkeys(r["planner"] for r in rows))
+    if not metric_keys or not planner_keys:
+        raise ValueError("table_rows: no summary rows to draw")
+    cell = {(r["planner"], r["metric"]): r for r in rows}
+    ncols = max(1, min(ncols, len(metric_keys)))
+    nrows = math.ceil(len(metric_keys) / ncols)
+    fig = _figure((3.2 * ncols, 2.8 * nrows))
+    axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
+    colors = _colors(len(planner_keys))
+    x = np.arange(len(planner_keys))
+    for ax, m in zip(axes, metric_keys):
+        found = [cell.get((p, m)) for p in planner_keys]
+        if not any(found):
+            raise KeyError(f"metrics: no row for metric {m!r}; metrics present: "
+                           f"{sorted({r['metric'] for r in rows})}")
+        v = np.array([c["value"] if c else math.nan for c in found])
+        lo = np.array([c["lo"] if c else math.nan for c in found])
+        hi = np.array([c["hi"] if c else math.nan for c in found])
+        ok = np.isfinite(v)  # an undefined cell (n = 0) gets no bar, only its tick
+        # error bars as distances from the value; an undefined end draws none
+        err = np.nan_to_num(np.stack([v - lo, hi - v]), nan=0.0).clip(min=0.0)
+        ax.bar(x[ok], v[ok], color=[c for c, o in zip(colors, ok) if o], yerr=err[:, ok], capsize=4,
+               ecolor="black")
+        ticks = [p if c is None or c["n"] is None else f"{p}\nn={c['n']}" for p, c in zip(planner_keys, found)]
+        ax.set_xticks(x, ticks, fontsize=8)
+        ax.set_xlim(-0.6, len(x) - 0.4)
+        label = next((c["label"] for c in found if c), m)
+        ax.set_title(label, fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+    for ax in axes[len(metric_keys):]:
+        ax.set_visible(False)
+    return fig
+
+
+def _is_num(v) -> bool:
+    try:
+        _f(v)
+        return True
+    except (TypeError, ValueError):
+        return False
+
+
+# --------------------------------------------------------------------------- trajectory
+
+
+def covariance_ellipse(cov, n_std: float = 1.0) -> tuple[float, float, float]:
+    """(semi-major, semi-minor [same unit as sqrt(cov)], angle [deg] of the major
+    axis from +x towards +y) of the ``n_std``-σ ellipse of a 2x2 covariance.
+
+    From the eigen-decomposition C = V diag(λ) Vᵀ: semi-axes n_std·sqrt(λ) along
+    the eigenvectors. The angle is in data coordinates, as matplotlib's
+    ``Ellipse`` expects (an inverted y axis flips it on screen consistently).
+    """
+    c = np.asarray(cov, dtype=float)
+    if c.shape != (2, 2):
+        raise ValueError(f"cov: expected shape (2, 2), got {c.shape}")
+    c = 0.5 * (c + c.T)  # float32 predictions can be slightly asymmetric
+    lam, vec = np.linalg.eigh(c)  # ascending
+    lam = np.clip(lam, 0.0, None)
+    major = vec[:, 1]
+    angle = math.degrees(math.atan2(major[1], major[0]))
+    angle = (angle + 90.0) % 180.0 - 90.0  # an axis, not a direction: (-90, 90]
+    return n_std * math.sqrt(lam[1]), n_std * math.sqrt(lam[0]), angle
+
+
+def _trajectory(result) -> Mapping[str, np.ndarray]:
+    traj = getattr(result, "trajectory", None)
+    if traj is None:
+        raise ValueError("result.trajectory is None: run the closed loop with record=True")
+    return traj
+
+
+def _need(traj: Mapping, *keys: str) -> None:
+    missing = [k for k in keys if traj.get(k) is None]
+    if missing:
+        raise ValueError(f"result.trajectory: missing {', '.join(missing)} (record=True records them)")
+
+
+def _title(result) -> str:
+    parts = [str(getattr(result, k)) for k in ("planner", "scene") if getattr(result, k, None) is not None]
+    seed = getattr(result, "seed", None)
+    return " ".join(parts) + (f" seed {seed}" if seed is not None else "")
+
+
+def draw_road(ax, centers: Sequence[float] = LANE_CENTERS, width: float = LANE_WIDTH) -> None:
+    """Lane lines of a straight road along x: solid edges, dashed lane dividers."""
+    edges = sorted({c - width / 2 for c in centers} | {c + width / 2 for c in centers})
+    for j, y in enumerate(edges):
+        outer = j in (0, len(edges) - 1)
+        ax.axhline(y, color="0.3" if outer else "0.6", lw=1.2 if outer else 0.8, ls="-" if outer else "--",
+                   zorder=0)
+
+
+def trajectory_plot(result, steps: Optional[Sequence[int]] = None, horizon_steps: Optional[Sequence[int]] = None,
+                    n_std: float = 1.0, ax=None, lane_centers: Sequence[float] = LANE_CENTERS,
+                    lane_width: float = LANE_WIDTH):
+    """Top view of one recorded episode, y axis pointing down as in the frames.
+
+    Draws the road, the ego's and agents' paths (ego (S+1, 4), agents
+    (S+1, N, 4)), and at each of ``steps`` (control steps in 0..S-1; default
+    three spread over the episode) the agents' predicted mode means
+    (pred_means (S, N, K, T, 2)) with ``n_std``-σ ellipses of pred_covs at
+    ``horizon_steps`` (indices into T; default T/4, T/2, T-1), drawn with an
+    opacity growing with the mode probability (probs (S, N, K)), and the ego's
+    chosen plan (plan (S, T+1, 4)) dashed.
+    """
+    traj = _trajectory(result)
+    _need(traj, "ego", "agents", "pred_means", "pred_covs", "probs", "plan")
+    _, Ellipse = _plt()
+    ego, agents = np.asarray(traj["ego"]), np.asarray(traj["agents"])
+    means, covs, probs, plan = (np.asarray(traj[k]) for k in ("pred_means", "pred_covs", "probs", "plan"))
+    S, N, K, T = means.shape[:4]
+    if steps is None:
+        steps = sorted(set(np.linspace(0, max(S - 1, 0), min(3, S)).round().astype(int).tolist())) if S else []
+    for s in steps:
+        if not 0 <= s < S:
+            raise ValueError(f"steps: {s} is outside 0..{S - 1} (control steps of this episode)")
+    if horizon_steps is None:
+        horizon_steps = sorted({max(T // 4 - 1, 0), T // 2 - 1, T - 1})
+    fig = None
+    if ax is None:
+        fig = _figure((11, 3.6))
+        ax = fig.add_subplot()
+    draw_road(ax, lane_centers, lane_width)
+    colors = _colors(N)
+    ax.plot(ego[:, 0], ego[:, 1], "-", color="black", lw=2, label="ego")
+    ax.plot(ego[0, 0], ego[0, 1], "o", color="black", ms=4)
+    for i in range(N):
+        ok = np.isfinite(agents[:, i, :2]).all(-1)
+        ax.plot(agents[ok, i, 0], agents[ok, i, 1], "-", color=colors[i], lw=1.5, label=f"vehicle {i + 1}")
+    ls = ["-", "--", ":", "-."]
+    for s in steps:
+        ax.plot(plan[s, :, 0], plan[s, :, 1], "--", color="black", lw=1, alpha=0.8)
+        ax.plot(ego[s, 0], ego[s, 1], "s", color="black", ms=5)
+        for i in range(N):
+            ax.plot(agents[s, i, 0], agents[s, i, 1], "s", color=colors[i], ms=5)
+            for k in range(K):
+                p = float(probs[s, i, k])
+                if not np.isfinite(p) or not np.isfinite(means[s, i, k]).all():
+                    continue
+                a = 0.05 + 0.9 * min(max(p, 0.0), 1.0)  # faint for unlikely modes, never invisible
+                ax.plot(means[s, i, k, :, 0], means[s, i, k, :, 1], ls[k % len(ls)], color=colors[i], alpha=a, lw=1)
+                for t in horizon_steps:
+                    w, h, ang = covariance_ellipse(covs[s, i, k, t], n_std)
+                    # outlines with a light fill: metre-scale ellipses of neighbouring agents overlap
+                    ax.add_patch(Ellipse(tuple(means[s, i, k, t]), 2 * w, 2 * h, angle=ang, facecolor=colors[i],
+                                         edgecolor=colors[i], alpha=a, lw=0.8, fill=False))
+                    ax.add_patch(Ellipse(tuple(means[s, i, k, t]), 2 * w, 2 * h, angle=ang, facecolor=colors[i],
+                                         alpha=0.08 * a, lw=0))
+    ax.plot([], [], "--", color="black", lw=1, label="ego plan")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    half = lane_width / 2
+    ax.set_ylim(max(lane_centers) + half + 1, min(lane_centers) - half - 1)  # inverted: y points down on screen
+    xs = np.concatenate([ego[:, 0], agents[..., 0].ravel(), plan[..., 0].ravel() if S else []])
+    xs = xs[np.isfinite(xs)]
+    if xs.size:
+        ax.set_xlim(xs.min() - 5, xs.max() + 5)
+        # true proportions while the scene is short; a long episode would be a sliver
+        if xs.max() - xs.min() + 10 <= 12 * (max(lane_centers) - min(lane_centers) + lane_width + 2):
+            ax.set_aspect("equal", adjustable="box")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), fontsize=7, ncol=N + 2, frameon=False)
+    ax.set_title(f"{_title(result)}: predictions at steps {list(steps)}", fontsize=10)
+    return fig if fig is not None else ax.figure
+
+
+# --------------------------------------------------------------------------- risk (Fig. 2)
+
+
+def risk_figure(result, dt: float = 0.1, threshold: Optional[float] = None, ax=None):
+    """Each mode's peak risk along the chosen plan vs time (risk (S, N, K)): one
+    line per agent (colour) and mode (line style); ``threshold`` draws a
+    horizontal line (e.g. the information cutoff τ on the raw scale)."""
+    traj = _trajectory(result)
+    _need(traj, "risk")
+    risk = np.asarray(traj["risk"], dtype=float)
+    S, N, K = risk.shape
+    fig = None
+    if ax is None:
+        fig = _figure((7, 3.6))
+        ax = fig.add_subplot()
+    t = np.arange(S) * dt
+    colors, ls = _colors(N), ["-", "--", ":", "-."]
+    for i in range(N):
+        for k in range(K):
+            ax.plot(t, risk[:, i, k], ls[k % len(ls)], color=colors[i], lw=1.3, label=f"vehicle {i + 1}, mode {k + 1}")
+    if threshold is not None:
+        ax.axhline(threshold, color="red", lw=1, ls="-.", label=f"threshold {threshold:g}")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("risk")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=max(1, K), loc="upper right")
+    ax.set_title(f"{_title(result)}: mode risk", fontsize=10)
+    return fig if fig is not None else ax.figure
+
+
+# --------------------------------------------------------------------------- φ₂ belief (Fig. 4)
+
+
+def weighted_moments(particles, log_weights) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior mean and std per component: particles (..., M, D) and
+    log_weights (..., M) (unnormalised) -> two arrays (..., D)."""
+    x = np.asarray(particles, dtype=float)
+    lw = np.asarray(log_weights, dtype=float)
+    lw = lw - np.max(lw, axis=-1, keepdims=True)  # softmax without overflow
+    w = np.exp(lw)
+    w = w / w.sum(-1, keepdims=True)
+    mean = np.einsum("...m,...md->...d", w, x)
+    var = np.einsum("...m,...md->...d", w, (x - mean[..., None, :]) ** 2)
+    return mean, np.sqrt(np.clip(var, 0.0, None))
+
+
+def phi2_series(result) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """(mean (S+1, N), std (S+1, N) or None) of φ₂ per step: from the recorded
+    particles if there are any, else ``result.phi_mean`` (no std)."""
+    traj = getattr(result, "trajectory", None) or {}
+    if traj.get("particles") is not None and traj.get("log_weights") is not None:
+        mean, std = weighted_moments(traj["particles"], traj["log_weights"])
+        return mean[..., 1], std[..., 1]
+    phi = getattr(result, "phi_mean", None)
+    if phi is None or np.asarray(phi).size == 0:
+        raise ValueError("result: no particles in the trajectory and no phi_mean to plot")
+    return np.asarray(phi, dtype=float)[..., 1], None
+
+
+def phi2_figure(results, dt: float = 0.1):
+    """Posterior mean of φ₂ per vehicle vs time, a ±1 weighted-std band from the
+    particles, and the true φ₂ (``agent_phi[:, 1]``) dashed; one panel per
+    result (a single result or a list, e.g. probing next to no_probing)."""
+    results = list(results) if isinstance(results, (list, tuple)) else [results]
+    if not results:
+        raise ValueError("results: expected at least one result")
+    fig = _figure((4.6 * len(results), 3.4))
+    axes = fig.subplots(1, len(results), squeeze=False, sharey=True).ravel()
+    for ax, r in zip(axes, results):
+        mean, std = phi2_series(r)
+        steps, N = mean.shape
+        t = np.arange(steps) * dt
+        colors = _colors(N)
+        true = getattr(r, "agent_phi", None)
+        for i in range(N):
+            ax.plot(t, mean[:, i], color=colors[i], lw=1.5, label=f"vehicle {i + 1}")
+            if std is not None:
+                ax.fill_between(t, mean[:, i] - std[:, i], mean[:, i] + std[:, i], color=colors[i], alpha=0.2, lw=0)
+            if true is not None and i < len(true):
+                ax.axhline(float(np.asarray(true)[i, 1]), color=colors[i], ls="--", lw=1)
+        ax.set_xlabel("time [s]")
+        ax.set_title(_title(r), fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("φ₂ (safety weight)")
+    axes[0].plot([], [], "--", color="0.3", lw=1, label="true")
+    axes[0].legend(fontsize=7, loc="best")
+    return fig
