@@ -4,3 +4,4 @@ seeds: "0"
 max_steps: 150
 planner:
   name: probing
+  guesses: [warm, coast]

@@ -233,3 +233,19 @@ def test_compiled_step_agrees_with_eager():
     compiled = plan(dataclasses.replace(cfg, compile=True), s)
     torch.testing.assert_close(compiled.controls, eager.controls, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(compiled.diagnostics.total, eager.diagnostics.total, rtol=1e-4, atol=1e-4)
+
+
+def test_candidate_cost_ranks_candidates():
+    # two candidate references, the second one lane 4 m away: without a selection cost the
+    # near one wins; a cost on it larger than the tracking difference makes the far one win
+    s = lane_scene([], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.0, 8.0), ref_speed=8.0, ref_lane=0.0)
+    far = s.reference.clone()
+    far[..., 1] += 4.0
+    refs = torch.stack([s.reference, far], dim=1)
+    cfg = PlannerConfig(name="no_probing", iterations=10, guesses=("coast",))
+    free = Planner(cfg).plan(s.ego, refs, s.prediction)
+    assert int(free.diagnostics.chosen[0]) == 0
+    paid = Planner(cfg).plan(s.ego, refs, s.prediction, candidate_cost=torch.tensor([[1e6, 0.0]]))
+    assert int(paid.diagnostics.chosen[0]) == 1
+    with pytest.raises(ValueError, match="candidate_cost"):
+        Planner(cfg).plan(s.ego, refs, s.prediction, candidate_cost=torch.zeros(1, 3))

@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .run_command import add_run_command
 
     add_run_command(sub)
+    from .evaluation.cli import add_eval_command
+
+    add_eval_command(sub)
     return parser
 
 

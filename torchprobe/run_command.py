@@ -46,7 +46,9 @@ class RunConfig:
     batch_size: Optional[int] = None
     video_episodes: int = 1
     dashboard: bool = True
-    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    # two initial guesses in closed loop: the warm start does most of the work (the same
+    # outcomes as four on the paper's scenes, measured; half the rows per solve)
+    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(guesses=("warm", "coast")))
     loop: LoopConfig = field(default_factory=LoopConfig)
 
     def check(self, path: str) -> None:

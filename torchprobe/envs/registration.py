@@ -25,18 +25,31 @@ LANE_CHANGE_SCENE_IDS = {
     "MC": "torchprobe/LaneChange-MC-v0",
 }
 
+#: The intersection scenes (paper Sec. V-E): scene name -> gymnasium id.
+INTERSECTION_ID = "torchprobe/Intersection-v0"
+INTERSECTION_MC_ID = "torchprobe/Intersection-MC-v0"
+INTERSECTION_SCENE_IDS = {"fixed": INTERSECTION_ID, "MC": INTERSECTION_MC_ID}
+_INTERSECTION_ENTRY = "torchprobe.envs.intersection:IntersectionEnv"
+
 
 def register_envs() -> list[str]:
     """Register every torchprobe id not registered yet; returns the ids it added."""
     added = []
-    wanted = [(LANE_CHANGE_ID, {})] + [(i, {"config": {"scene": name}}) for name, i in LANE_CHANGE_SCENE_IDS.items()]
-    for env_id, kwargs in wanted:
+    wanted = [(LANE_CHANGE_ID, {}, _LANE_CHANGE_ENTRY)]
+    wanted += [(i, {"config": {"scene": name}}, _LANE_CHANGE_ENTRY) for name, i in LANE_CHANGE_SCENE_IDS.items()]
+    wanted += [(i, {"config": {"scene": name}}, _INTERSECTION_ENTRY) for name, i in INTERSECTION_SCENE_IDS.items()]
+    for env_id, kwargs, entry in wanted:
         if env_id in gymnasium.registry:
             continue
         # no max_episode_steps: the env truncates itself on an integer step count
-        gymnasium.register(id=env_id, entry_point=_LANE_CHANGE_ENTRY, kwargs=kwargs)
+        gymnasium.register(id=env_id, entry_point=entry, kwargs=kwargs)
         added.append(env_id)
     return added
+
+
+def is_intersection(scene: str) -> bool:
+    """Whether a scene name names an intersection scene ("intersection", "intersection_mc", ...)."""
+    return str(scene).strip().lower().replace("-", "_").startswith("intersection")
 
 
 def make_env(scene: str, render_mode: str | None = None, **overrides: Any) -> gymnasium.Env:
@@ -44,11 +57,20 @@ def make_env(scene: str, render_mode: str | None = None, **overrides: Any) -> gy
 
     Args:
         scene: a lane-change preset name: "A.1", "A.2", "A.3", "B.1", "B.2",
-            "MC" (also "a1", "lane_change_mc", ...).
+            "MC" (also "a1", "lane_change_mc", ...), or "intersection" /
+            "intersection_mc" (paper Sec. V-E).
         render_mode: None, "rgb_array" or "human".
-        **overrides: LaneChangeConfig fields, e.g. ``seed=3`` or
+        **overrides: LaneChangeConfig (or IntersectionConfig) fields, e.g. ``seed=3`` or
             ``randomization={"p_defensive": 0.3}`` (nested dicts allowed).
     """
+    if is_intersection(scene):
+        from .intersection import intersection_scene
+        from .intersection import scene_name as intersection_scene_name
+
+        register_envs()
+        name = intersection_scene_name(scene)  # "intersection" -> "fixed", "intersection_mc" -> "MC"
+        cfg = intersection_scene(name, **overrides)
+        return gymnasium.make(INTERSECTION_SCENE_IDS[name], render_mode=render_mode, config={"scene": cfg})
     from .lane_change import lane_change_scene, scene_name
 
     register_envs()

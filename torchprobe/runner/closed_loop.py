@@ -50,6 +50,7 @@ from .belief_update import (agent_reference, belief_mode_probs, executed_ego_pat
 from .metrics import EpisodeResult, episode_metrics
 from .config import LoopConfig
 from .reference import ReferenceConfig, build_reference, candidate_costs
+from .route import route_reference
 
 Tensor = torch.Tensor
 
@@ -122,6 +123,8 @@ class _Episode:
     terminated: bool = False
     truncated: bool = False
     fallbacks: int = 0
+    merged_at: Optional[int] = None
+    route: Optional[np.ndarray] = None  # (P, 2) the ego's route (intersection scenes), else None
 
 
 #: Per-step arrays kept with ``record=True`` (see :class:`EpisodeResult`'s trajectory).
@@ -149,6 +152,8 @@ class ClosedLoop:
             one); default ``Planner(planner_cfg)``.
         record: keep the trajectories in each result.
         render: with ``record``, keep an ``rgb_array`` frame per step (for videos).
+        settle_time: [s] end an episode this long after the ego first is wholly in
+            the target lane (None: run to the time limit); counts as truncated.
         mode_probs: which mode probabilities the planner weighs the modes by:
             "belief" (:func:`belief_mode_probs`: the predictor's probabilities
             reweighted by how the believed φ react to the ego's intended motion),
@@ -161,7 +166,8 @@ class ClosedLoop:
                  predictor: str | Predictor = "glk", belief_cfg: Optional[BeliefConfig] = None,
                  reference_cfg: Optional[ReferenceConfig] = None, env_overrides: Optional[dict] = None,
                  history_length: int = 10, dtype=torch.float32, device="cpu", planner: Any = None,
-                 record: bool = True, render: bool = False, mode_probs: str = "auto"):
+                 record: bool = True, render: bool = False, mode_probs: str = "auto",
+                 settle_time: Optional[float] = None):
         self.scenes = [scenes] if isinstance(scenes, str) else list(scenes)
         self.planner = planner if planner is not None else Planner(planner_cfg or PlannerConfig())
         self.cfg: PlannerConfig = getattr(self.planner, "cfg", planner_cfg or PlannerConfig())
@@ -179,6 +185,7 @@ class ClosedLoop:
         self.dtype, self.device = dtype, device
         self.record = record
         self.render = bool(render and record)
+        self.settle_time = settle_time
         if mode_probs not in ("auto", "belief", "predictor"):
             raise ValueError(f"mode_probs: expected 'auto', 'belief' or 'predictor', got {mode_probs!r}")
         self._belief_probs = mode_probs == "belief" or (mode_probs == "auto" and self.cfg.name != "cc_mpc")
@@ -206,21 +213,36 @@ class ClosedLoop:
             if abs(1.0 / u.scene.policy_frequency - self.objective.dt) > 1e-9:
                 raise ValueError(f"scene {sc}: control step {1.0 / u.scene.policy_frequency} s differs from the "
                                  f"planner's dt {self.objective.dt} s")
-            lane = u.road.network.get_lane(u.target_lane_index)
+            route = u.route_polyline() if hasattr(u, "route_polyline") else None
+            if route is not None:  # intersection: no target lane; the route instead
+                v_bar, lane_y, origin_y, width = float(u.route_speed), math.nan, math.nan, math.nan
+            else:
+                lane = u.road.network.get_lane(u.target_lane_index)
+                x0 = float(info["ego"][0])
+                v_bar, width = float(u.scene.v_bar), float(lane.width_at(0.0))
+                lane_y = float(lane.position(x0, 0.0)[1])
+                origin_y = float(u.road.network.get_lane(u.vehicle.lane_index).position(x0, 0.0)[1])
             ep = _Episode(
                 scene=sc, seed=seed, env=env, history=HistoryBuffer(N, self.history_length),
-                generator=torch.Generator(device=self.device).manual_seed(seed), v_bar=float(u.scene.v_bar),
-                lane_y=float(lane.position(float(info["ego"][0]), 0.0)[1]),
-                origin_y=float(u.road.network.get_lane(u.vehicle.lane_index).position(float(info["ego"][0]), 0.0)[1]),
-                lane_width=float(lane.width_at(0.0)),
+                generator=torch.Generator(device=self.device).manual_seed(seed), v_bar=v_bar,
+                lane_y=lane_y, origin_y=origin_y, lane_width=width,
                 vehicle_length=float(u.vehicle.LENGTH), num_agents=n,
                 ego=[], agents=[], in_lane=[], crashed=[], controls=[], fell_back=[], candidate=[], info=[],
                 violation=[], phi=[], extra={k: [] for k in _RECORDED},
-                agent_phi=np.array(info["agent_phi"]), agent_defensive=np.array(info["agent_defensive"]))
+                agent_phi=np.array(info["agent_phi"]), agent_defensive=np.array(info["agent_defensive"]),
+                route=route)
             self._record_info(ep, info, N)
             if self.render:
                 ep.extra["frames"].append(np.asarray(env.render(), dtype=np.uint8))
             self.episodes.append(ep)
+        kinds = {ep.route is not None for ep in self.episodes}
+        if len(kinds) > 1:
+            raise ValueError(f"scenes: lane-change and intersection scenes cannot share a batch, got {scenes}")
+        self._routes = None
+        if kinds == {True}:  # pad the routes to one length by repeating their last point
+            P = max(len(ep.route) for ep in self.episodes)
+            self._routes = torch.tensor(np.stack([np.concatenate([ep.route, np.repeat(ep.route[-1:], P - len(ep.route), 0)])
+                                                  for ep in self.episodes]), dtype=self.dtype, device=self.device)
         B = len(self.episodes)
         self._rows = list(range(B))
         self._t = 0
@@ -242,7 +264,8 @@ class ClosedLoop:
         ag[: a.shape[0]] = a
         ep.ego.append(np.asarray(info["ego"], float))
         ep.agents.append(ag)
-        ep.in_lane.append(bool(info["in_target_lane"]))
+        # the goal reached: in the target lane (lane change) or across (intersection)
+        ep.in_lane.append(bool(info["in_target_lane"] if "in_target_lane" in info else info["crossed"]))
         ep.crashed.append(bool(info["crashed"]))
         ep.agent_phi = np.array(info["agent_phi"])
 
@@ -262,6 +285,7 @@ class ClosedLoop:
         self._prev_agents = take_rows(self._prev_agents, idx)
         self._prev_path = take_rows(self._prev_path, idx)
         self._warm = take_rows(self._warm, idx)
+        self._routes = take_rows(self._routes, idx)
         self._chosen = take_rows(self._chosen, idx)
 
     def step(self) -> bool:
@@ -317,8 +341,11 @@ class ClosedLoop:
         rc = self.reference_cfg
         committed = torch.tensor([ep.steps * dt < rc.commit_time for ep in eps], device=self.device)
         align = torch.where(committed, torch.tensor(math.inf, **kw), torch.tensor(rc.align_distance, **kw))
-        reference = build_reference(obs.ego, current, obs.agent_mask, T, dt, lane_y, speed, rc,
-                                    origin_y if rc.hold == "origin" else None, align)
+        if self._routes is not None:
+            reference = route_reference(obs.ego, self._routes, T, dt, speed, rc.route_speeds)
+        else:
+            reference = build_reference(obs.ego, current, obs.agent_mask, T, dt, lane_y, speed, rc,
+                                        origin_y if rc.hold == "origin" else None, align)
         ego = EgoState(obs.ego)
 
         if self._belief_probs:
@@ -326,8 +353,7 @@ class ClosedLoop:
                 self._belief, mixture, agents_ref, self._intended_path(obs.ego, T, dt), oc))
         cand_cost = None
         if reference.dim() == 4 and (rc.progress_weight > 0 or rc.switch_cost > 0):
-            plain_end = obs.ego[:, 0] + speed * (T * dt)
-            cand_cost = candidate_costs(reference, plain_end, self._chosen, rc)
+            cand_cost = candidate_costs(reference, speed * (T * dt), self._chosen, rc)
         extra = {} if cand_cost is None else {"candidate_cost": cand_cost}
         result: PlanResult = self.planner.plan(ego, reference, mixture, self._belief, agents_ref,
                                                warm_start=self._warm, **extra)
@@ -375,6 +401,10 @@ class ClosedLoop:
             ep.info.append(info[i])
             ep.violation.append(float(violation[i]))
             limit = self.max_steps is not None and ep.steps >= self.max_steps
+            if self.settle_time is not None and ep.merged_at is None and ep.in_lane[-1]:
+                ep.merged_at = ep.steps
+            if ep.merged_at is not None and (ep.steps - ep.merged_at) * dt >= self.settle_time - 1e-9:
+                limit = True
             ep.terminated, ep.truncated = bool(term), bool(trunc or (limit and not term))
             ep.done = ep.terminated or ep.truncated
             if self.render:
@@ -417,7 +447,8 @@ class ClosedLoop:
             mask = np.zeros(self._num_agents, dtype=bool)
             mask[: ep.num_agents] = True
             m = episode_metrics(ego, agents, mask, np.array(ep.in_lane), np.array(ep.crashed), self.objective.dt,
-                                ep.lane_y, ep.lane_width, ep.vehicle_length)
+                                ep.lane_y, ep.lane_width, ep.vehicle_length, goal="cross" if ep.route is not None
+                                else "merge")
             phi = np.stack(ep.phi)[:, : ep.num_agents] if ep.phi else np.zeros((0, ep.num_agents, 3))
             ranking = [int(i) for i in np.argsort(-phi[-1, :, 1], kind="stable")] if len(phi) else []
             traj = None
@@ -438,7 +469,7 @@ class ClosedLoop:
                 scene=ep.scene, seed=ep.seed, planner=self.cfg.name, predictor=str(self.predictor_name),
                 steps=ep.steps, duration=ep.steps * self.objective.dt, terminated=ep.terminated,
                 truncated=ep.truncated, success=m["success"], collision=m["collision"],
-                time_to_merge=m["time_to_merge"], merge_step=m["merge_step"], gap_ahead=m["gap_ahead"],
+                time_to_merge=m["time_to_merge"], time_to_cross=m["time_to_cross"], merge_step=m["merge_step"], gap_ahead=m["gap_ahead"],
                 gap_behind=m["gap_behind"], merged_ahead_of=m["merged_ahead_of"], merged_behind=m["merged_behind"],
                 mean_speed=m["mean_speed"], mean_jerk=m["mean_jerk"], mean_angular_jerk=m["mean_angular_jerk"],
                 min_distance=m["min_distance"], fallbacks=ep.fallbacks,
@@ -482,14 +513,15 @@ def run_episodes(scene: str | Sequence[str], planner_cfg: PlannerConfig, predict
     if len(scenes) != len(seeds):
         raise ValueError(f"scene: expected one scene or {len(seeds)} (one per seed), got {len(scenes)}")
     step = batch_size or max(len(seeds), 1)
-    history_length = 10
+    history_length, settle_time = 10, None
     if loop is not None:
         predictor, belief_cfg, reference_cfg = loop.predictor, loop.belief, loop.reference
         mode_probs, history_length = loop.mode_probs, loop.history_length
+        settle_time = loop.settle_time
     out: list[EpisodeResult] = []
     for k in range(0, len(seeds), step):
         runner = ClosedLoop(scenes[k:k + step], planner_cfg, predictor, belief_cfg, reference_cfg, env_overrides,
                             history_length=history_length, dtype=dtype, device=device, record=record, render=render,
-                            mode_probs=mode_probs)
+                            mode_probs=mode_probs, settle_time=settle_time)
         out.extend(runner.run(seeds[k:k + step], max_steps))
     return out

@@ -7,7 +7,7 @@ key ``loop``; ``--set loop.reference.progress_weight=2`` overrides a field.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Optional
 
 from ..config import BeliefConfig, ConfigError
 from .reference import ReferenceConfig
@@ -25,6 +25,11 @@ class LoopConfig:
         :class:`torchprobe.runner.closed_loop.ClosedLoop`): auto / belief / predictor.
     belief: the particle belief's prior and filter.
     reference: the ego's reference and its gap candidates.
+    settle_time: [s] an episode ends this long after the ego is wholly inside the
+        target lane (None: at the scene's time limit). The paper's metrics are
+        decided by then (time to merge and the gaps at the merge; speed and jerks
+        are averaged up to the end), and a Monte Carlo run does not spend half
+        its time driving down an empty lane.
     """
 
     predictor: str = "glk_speed"
@@ -32,9 +37,12 @@ class LoopConfig:
     mode_probs: Literal["auto", "belief", "predictor"] = "auto"
     belief: BeliefConfig = field(default_factory=BeliefConfig)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    settle_time: Optional[float] = 2.0
 
     def check(self, path: str) -> None:
         if not self.predictor.strip():
             raise ConfigError(f"{path}.predictor: expected a predictor name, got {self.predictor!r}")
         if self.history_length < 2:
             raise ConfigError(f"{path}.history_length: expected an integer >= 2, got {self.history_length}")
+        if self.settle_time is not None and not self.settle_time >= 0:
+            raise ConfigError(f"{path}.settle_time: expected a value >= 0 or null, got {self.settle_time}")

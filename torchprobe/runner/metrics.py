@@ -80,8 +80,14 @@ def merge_gaps(ego: np.ndarray, agents: np.ndarray, agent_mask: np.ndarray, targ
 
 def episode_metrics(ego: np.ndarray, agents: np.ndarray, agent_mask: np.ndarray, in_target_lane: np.ndarray,
                     crashed: np.ndarray, dt: float, target_lane_y: float, lane_width: float = 4.0,
-                    vehicle_length: float = 5.0, controls: Optional[np.ndarray] = None) -> dict[str, Any]:
-    """The metrics of the module docstring as a dict of Python scalars."""
+                    vehicle_length: float = 5.0, controls: Optional[np.ndarray] = None,
+                    goal: str = "merge") -> dict[str, Any]:
+    """The metrics of the module docstring as a dict of Python scalars.
+
+    ``goal="cross"`` (intersection scenes): ``in_target_lane`` holds "has crossed"
+    (left the intersection on its exit lane), success is crossing without a
+    collision, ``time_to_cross`` its time; the gaps are NaN (no target lane).
+    """
     ego = np.asarray(ego, float)
     agents = np.asarray(agents, float).reshape(ego.shape[0], -1, 4)
     agent_mask = np.asarray(agent_mask, bool).reshape(-1)
@@ -90,7 +96,12 @@ def episode_metrics(ego: np.ndarray, agents: np.ndarray, agent_mask: np.ndarray,
     collision = bool(crashed.any())
     merged = np.where(in_lane)[0]
     out: dict[str, Any] = {"collision": collision, "success": bool(merged.size > 0 and not collision)}
-    if merged.size:
+    out["time_to_cross"] = math.nan
+    if merged.size and goal == "cross":
+        k = int(merged[0])
+        out.update(merge_step=k, time_to_merge=math.nan, time_to_cross=k * dt, gap_ahead=math.nan,
+                   gap_behind=math.nan, merged_behind=-1, merged_ahead_of=-1)
+    elif merged.size:
         k = int(merged[0])
         gap_a, gap_b, ia, ib = merge_gaps(ego[k], agents[k], agent_mask, target_lane_y, lane_width, vehicle_length)
         out.update(merge_step=k, time_to_merge=k * dt, gap_ahead=gap_a, gap_behind=gap_b,
@@ -100,8 +111,8 @@ def episode_metrics(ego: np.ndarray, agents: np.ndarray, agent_mask: np.ndarray,
                    merged_behind=-1, merged_ahead_of=-1)
     out["mean_speed"] = float(ego[:, 3].mean())
     out["mean_jerk"], out["mean_angular_jerk"] = jerk_metrics(ego, dt, controls)
-    if agent_mask.any():
-        d = np.linalg.norm(agents[:, agent_mask, :2] - ego[:, None, :2], axis=-1)
+    d = np.linalg.norm(agents[:, agent_mask, :2] - ego[:, None, :2], axis=-1)
+    if agent_mask.any() and np.isfinite(d).any():  # NaN: vehicles that have left the scene
         out["min_distance"] = float(np.nanmin(d))
     else:
         out["min_distance"] = math.nan
@@ -145,6 +156,8 @@ class EpisodeResult:
             (real agents only).
         candidate: (S,) index of the reference candidate the planner chose each step
             (see :mod:`torchprobe.runner.reference`).
+        time_to_cross: [s] intersection scenes: time of the first step across (NaN
+            if never, and in the lane-change scenes; merge_step is that step then).
         dt: [s] control step; target_lane_y / origin_lane_y [m]: centre lines of the
             target lane and of the lane the ego started in; lane_width [m].
         batch_id: which closed-loop batch ran it (episodes sharing one share ``timing``).
@@ -188,6 +201,7 @@ class EpisodeResult:
     phi_mean: np.ndarray
     phi2_ranking: list
     candidate: np.ndarray
+    time_to_cross: float = math.nan
     dt: float = 0.1
     target_lane_y: float = math.nan
     origin_lane_y: float = math.nan
@@ -213,3 +227,27 @@ class EpisodeResult:
             for k in ("planner_ms", "wall_s", "batch_id", "timing"):
                 d.pop(k)
         return _jsonable(d)
+
+
+#: EpisodeResult fields held as numpy arrays (lists in a results line).
+_ARRAY_FIELDS = {"agent_phi": float, "agent_defensive": bool, "phi_mean": float, "candidate": int}
+
+
+def result_from_dict(d: dict) -> EpisodeResult:
+    """An :class:`EpisodeResult` from a results line (:meth:`EpisodeResult.to_dict`):
+    arrays back to numpy, None back to NaN for float metrics; unknown keys are
+    ignored (lines written by newer versions), missing optional ones defaulted."""
+    import dataclasses
+
+    kw = {}
+    for f in dataclasses.fields(EpisodeResult):
+        if f.name not in d:
+            continue
+        v = d[f.name]
+        if f.name in _ARRAY_FIELDS:
+            tp = _ARRAY_FIELDS[f.name]
+            v = np.array([] if v is None else v, dtype=tp)  # None -> NaN for floats
+        elif v is None and f.type in ("float", float):
+            v = math.nan
+        kw[f.name] = v
+    return EpisodeResult(**kw)

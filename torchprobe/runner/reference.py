@@ -80,6 +80,9 @@ class ReferenceConfig:
     # on switching, the choice flips with every small change of the costs.
     progress_weight: float = 0.0  # [cost / m] per metre the candidate ends behind the plain reference
     switch_cost: float = 0.0  # [cost] for choosing another candidate than at the last step
+    # intersection scenes: one candidate per target speed, as fractions of the route speed
+    # (go through / slow down / stop: cross before or after the others, see runner/route.py)
+    route_speeds: tuple[float, ...] = (1.0, 0.5, 0.0)
 
     def __post_init__(self):
         for name in ("progress_weight", "switch_cost"):
@@ -93,6 +96,8 @@ class ReferenceConfig:
             raise ConfigError(f"reference.desired_speed: expected a value >= 0, got {self.desired_speed}")
         if not self.commit_time >= 0:
             raise ConfigError(f"reference.commit_time: expected a value >= 0, got {self.commit_time}")
+        if not self.route_speeds or any(not 0 <= f <= 2 for f in self.route_speeds):
+            raise ConfigError(f"reference.route_speeds: expected fractions in [0, 2], got {self.route_speeds}")
         if self.hold not in ("origin", "current"):
             raise ConfigError(f"reference.hold: expected 'origin' or 'current', got {self.hold!r}")
         if self.candidates not in ("gaps", "lane"):
@@ -244,16 +249,20 @@ def build_reference(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon:
     return gap_references(state0, agents, agent_mask, horizon, dt, lane_y, cfg, speed, origin_y, align_distance)[0]
 
 
-def candidate_costs(reference: Tensor, plain_end_x: Tensor, previous: Optional[Tensor], cfg: ReferenceConfig) -> Tensor:
+def candidate_costs(reference: Tensor, plain_distance: Tensor, previous: Optional[Tensor],
+                    cfg: ReferenceConfig) -> Tensor:
     """Selection cost per candidate (B, C): ``progress_weight`` per metre that the
-    candidate's reference ends behind ``plain_end_x (B,)`` (the plain reference's x
-    at t = T), plus ``switch_cost`` for every candidate other than ``previous (B,)``
-    (the index chosen at the last step; None at the first step).
+    candidate's reference falls short, over the horizon, of ``plain_distance (B,)``
+    (what the plain reference at the desired speed covers), plus ``switch_cost``
+    for every candidate other than ``previous (B,)`` (the index chosen at the
+    last step; None at the first step).
 
     Args:
-        reference: (B, C, T+1, 4) candidates from :func:`gap_references`.
+        reference: (B, C, T+1, 4) candidates (each starts at the ego).
     """
-    lost = (plain_end_x[:, None] - reference[:, :, -1, 0]).clamp_min(0.0)
+    steps = reference[:, :, 1:, :2] - reference[:, :, :-1, :2]
+    covered = steps.norm(dim=-1).sum(-1)  # path length of each candidate (B, C): its progress
+    lost = (plain_distance[:, None] - covered).clamp_min(0.0)
     cost = cfg.progress_weight * lost
     if previous is not None and cfg.switch_cost > 0:
         C = reference.shape[1]

@@ -1,0 +1,16 @@
+# Monte Carlo intersection (paper Table III): 200 random intersection scenes,
+# each run by the three planners on the same seeds 0-199. Run with:
+#   torchprobe eval --preset configs/eval_intersection.yaml --run-dir runs/mc_intersection
+# The scene name must be known to torchprobe.envs.make_env when the run starts.
+scene: intersection_mc
+episodes: 200
+first_seed: 0
+planners: [cc_mpc, no_probing, probing]
+loop: {}                 # predictor (glk_speed), belief, reference: torchprobe/runner/config.py
+max_steps: null          # the scene's own duration
+batch_size: 25
+workers: 0
+backend: local
+metrics: intersection
+planner:                 # the tuned defaults (configs/planner_*.yaml), with two initial guesses:
+  guesses: [warm, coast] # the warm start does most of the work in closed loop (same outcomes, half the rows)

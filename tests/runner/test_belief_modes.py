@@ -1,0 +1,73 @@
+"""The belief's use of a predictor's mode likelihoods, and the belief-weighted mode
+probabilities the planner gets; checked against direct per-particle computations."""
+import math
+
+import torch
+
+from torchprobe.behaviour import reward_features
+from torchprobe.config import BeliefConfig, ObjectiveConfig
+from torchprobe.runner.belief_update import belief_mode_probs, update_belief
+from torchprobe.types import AgentReference, GaussianMixture, ParticleBelief
+
+D64 = torch.float64
+
+
+def _scene():
+    """One agent ahead of the ego in the next lane, three speed modes (yield, hold, close up)."""
+    T = 25
+    t = torch.arange(1, T + 1, dtype=D64) * 0.1
+    modes = [torch.stack([10.0 + 6 * t + 0.5 * a * t * t, torch.full_like(t, 4.0)], -1) for a in (-2.5, 0.0, 1.5)]
+    means = torch.stack(modes)[None, None]
+    covs = (0.3 * torch.eye(2, dtype=D64)).expand(1, 1, 3, T, 2, 2).clone()
+    probs = torch.tensor([[[0.25, 0.5, 0.25]]], dtype=D64)
+    pred = GaussianMixture(means, covs, probs, torch.ones(1, 1, dtype=torch.bool))
+    agents = AgentReference(speed=torch.tensor([[6.0]], dtype=D64), path=modes[1][None, None].clone())
+    ego = torch.stack([14.0 + 6 * t, 4.0 - 2.0 * torch.exp(-t)], -1)[None]  # noses in just ahead of it
+    particles = torch.tensor([[[[0.3, 1.0, 0.2], [0.5, 0.0, 0.25], [0.4, 0.5, 0.2]]]], dtype=D64)
+    lw = torch.log(torch.tensor([[[0.2, 0.5, 0.3]]], dtype=D64))
+    return pred, agents, ego, ParticleBelief(particles, lw)
+
+
+def _p_hat(pred, agents, ego, phi, obj):
+    """Boltzmann mode probabilities of one particle, written out (no log-softmax helper)."""
+    b = obj.behaviour
+    f = reward_features(pred.means, ego, agents.speed, agents.path, obj.dt, b.distance_cap)[0, 0]  # (K, D)
+    r = (f * phi).sum(-1)
+    w = pred.probs[0, 0] * torch.exp(b.rationality * r)
+    return w / w.sum()
+
+
+def test_belief_mode_probs_is_the_weighted_boltzmann_mixture():
+    pred, agents, ego, belief = _scene()
+    obj = ObjectiveConfig()
+    got = belief_mode_probs(belief, pred, agents, ego, obj)[0, 0]
+    w = belief.log_weights.exp()[0, 0]
+    want = sum(w[m] * _p_hat(pred, agents, ego, belief.particles[0, 0, m], obj) for m in range(3))
+    assert torch.allclose(got, want, atol=1e-10)
+    # the safety-minded particle puts more mass on yielding than the indifferent one
+    assert _p_hat(pred, agents, ego, belief.particles[0, 0, 0], obj)[0] > \
+        _p_hat(pred, agents, ego, belief.particles[0, 0, 1], obj)[0]
+
+
+def test_mode_likelihoods_replace_the_position_likelihood():
+    pred, agents, ego, belief = _scene()
+    obj = ObjectiveConfig()
+    ll_modes = torch.tensor([[[0.0, -30.0, -60.0]]], dtype=D64)  # the agent visibly yielded
+    g = [torch.Generator().manual_seed(0)]
+    cfg = BeliefConfig(resample_threshold=0.0)
+    seen = torch.ones(1, 1, dtype=torch.bool)
+    observed = pred.means[:, :, 1, 0]  # its position says nothing: the modes differ by ~1 cm at one step
+    new, step = update_belief(belief, pred, agents, ego, observed, seen, cfg, obj, g, ll_modes, seen)
+    # per particle: log Σ_k p̂_k(φ_m) exp(ll_k), then normalised with the prior weights
+    want = torch.stack([torch.log((_p_hat(pred, agents, ego, belief.particles[0, 0, m], obj)
+                                   * ll_modes[0, 0].exp()).sum()) for m in range(3)])
+    assert torch.allclose(step.log_likelihood[0, 0], want, atol=1e-9)
+    post = torch.softmax(belief.log_weights[0, 0] + want, -1)
+    assert torch.allclose(new.log_weights.exp()[0, 0], post, atol=1e-9)
+    assert post[0] / post[1] > belief.log_weights.exp()[0, 0, 0] / belief.log_weights.exp()[0, 0, 1]
+    # masked out: the position Gaussian is used instead
+    _, step2 = update_belief(belief, pred, agents, ego, observed, seen, cfg, obj, g, ll_modes,
+                             torch.zeros(1, 1, dtype=torch.bool))
+    _, step3 = update_belief(belief, pred, agents, ego, observed, seen, cfg, obj, g)
+    assert torch.allclose(step2.log_likelihood, step3.log_likelihood)
+    assert math.isfinite(float(step2.log_likelihood.sum()))

@@ -1,0 +1,19 @@
+"""Candidate selection costs: progress given up and switching, by hand."""
+import torch
+
+from torchprobe.runner.reference import ReferenceConfig, candidate_costs
+
+
+def test_candidate_costs_by_hand():
+    T = 10
+    t = torch.arange(T + 1, dtype=torch.float64) * 0.1
+    # three candidates along x from 0: at 6, 3 and 8 m/s (the plain one covers 6 m/s x 1 s = 6 m)
+    xs = [v * t for v in (6.0, 3.0, 8.0)]
+    ref = torch.stack([torch.stack([x, torch.zeros_like(x), torch.zeros_like(x), torch.zeros_like(x)], -1)
+                       for x in xs])[None]
+    cfg = ReferenceConfig(progress_weight=2.0, switch_cost=5.0)
+    cost = candidate_costs(ref, torch.tensor([6.0], dtype=torch.float64), torch.tensor([2]), cfg)
+    # lost progress: 0, 3 m, 0 (ahead is not rewarded); switching away from 2 costs 5
+    assert torch.allclose(cost, torch.tensor([[5.0, 2.0 * 3.0 + 5.0, 0.0]], dtype=torch.float64))
+    first = candidate_costs(ref, torch.tensor([6.0], dtype=torch.float64), None, cfg)
+    assert torch.allclose(first, torch.tensor([[0.0, 6.0, 0.0]], dtype=torch.float64))

@@ -1,0 +1,126 @@
+"""The Monte Carlo evaluation's config (``torchprobe eval``), loaded strictly.
+
+Presets: ``configs/eval_lane_change.yaml`` and ``configs/eval_intersection.yaml``;
+load with ``load_eval_config(path, ["episodes=20", "planner.iterations=10"])``.
+
+Fields split in two kinds. Those that decide the results (scene, seeds,
+planners, planner, loop, max_steps, metrics) must be identical when a run
+folder is resumed. The execution fields in :data:`EXECUTION_FIELDS` (how many
+processes, which backend, how episodes are batched, the label) may change
+between sessions: an episode's result does not depend on them.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Mapping
+
+from ..config import ConfigError, PlannerConfig, load_config, to_dict
+from ..runner.config import LoopConfig
+
+#: The planner names a run may list (PlannerConfig.name's choices).
+PLANNER_NAMES: tuple[str, ...] = typing.get_args(typing.get_type_hints(PlannerConfig)["name"])
+
+#: Fields that may differ between the sessions of one run folder.
+EXECUTION_FIELDS = ("name", "batch_size", "workers", "backend", "ray_address", "dashboard", "video_episodes")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Every (planner, seed) for seeds first_seed .. first_seed + episodes - 1.
+
+    Each planner runs the same seeds, hence the same scenes: the MC env draws its
+    spawns and the agents' φ from the seed alone.
+    """
+
+    name: str = ""  # a label; names the run folder when set (else scene, planners, first seed)
+    scene: str = "MC"  # scene name (make_env); unknown names fail when the run starts
+    episodes: int = 200  # episodes per planner
+    first_seed: int = 0  # seeds first_seed .. first_seed + episodes - 1
+    planners: tuple[str, ...] = ("cc_mpc", "no_probing", "probing")
+    planner: PlannerConfig = field(default_factory=PlannerConfig)  # base config; name replaced per planner
+    loop: LoopConfig = field(default_factory=LoopConfig)  # predictor, belief, reference (runner/config.py)
+    max_steps: int | None = None  # [steps of 0.1 s] per episode; None: the scene's own duration
+    batch_size: int = 25  # episodes of one planner stepped together (one batched planner call per step)
+    workers: int = 0  # processes; 0: one per CPU core; 1: in this process (no pool, for debugging)
+    backend: Literal["local", "ray"] = "local"  # local process pool, or Ray tasks
+    ray_address: str | None = None  # Ray cluster to join ("auto", "host:6379"); None: start a local Ray
+    metrics: Literal["lane_change", "intersection"] = "lane_change"  # which table to build
+    dashboard: bool = True  # TensorBoard dashboard + figures in the run folder at the end
+    video_episodes: int = 1  # per planner, the first seeds re-run recorded and rendered (GIF, plots); 0: none
+
+    def check(self, path: str) -> None:
+        if not self.scene.strip():
+            raise ConfigError(f"{path}.scene: expected a scene name, got {self.scene!r}")
+        if self.episodes < 1:
+            raise ConfigError(f"{path}.episodes: expected a value >= 1, got {self.episodes}")
+        if self.first_seed < 0:
+            raise ConfigError(f"{path}.first_seed: expected a value >= 0, got {self.first_seed}")
+        if not self.planners:
+            raise ConfigError(f"{path}.planners: expected at least one of {list(PLANNER_NAMES)}")
+        for i, p in enumerate(self.planners):
+            if p not in PLANNER_NAMES:
+                hint = difflib.get_close_matches(p, PLANNER_NAMES, n=1)
+                extra = f" (did you mean {hint[0]!r}?)" if hint else ""
+                raise ConfigError(f"{path}.planners[{i}]: unknown planner {p!r}{extra}; "
+                                  f"known: {', '.join(PLANNER_NAMES)}")
+        dup = sorted({p for p in self.planners if self.planners.count(p) > 1})
+        if dup:
+            raise ConfigError(f"{path}.planners: listed more than once: {', '.join(dup)}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ConfigError(f"{path}.max_steps: expected a value >= 1 or null, got {self.max_steps}")
+        if self.video_episodes < 0:
+            raise ConfigError(f"{path}.video_episodes: expected a value >= 0, got {self.video_episodes}")
+        if self.batch_size < 1:
+            raise ConfigError(f"{path}.batch_size: expected a value >= 1, got {self.batch_size}")
+        if self.workers < 0:
+            raise ConfigError(f"{path}.workers: expected a value >= 0 (0: one per core), got {self.workers}")
+        if self.ray_address is not None and not self.ray_address.strip():
+            raise ConfigError(f"{path}.ray_address: expected an address or null, got {self.ray_address!r}")
+        bad = set(self.name) & set('/\\:*?"<>|')
+        if bad or self.name in (".", ".."):
+            raise ConfigError(f"{path}.name: {self.name!r} cannot be a folder name "
+                              f"(no {' '.join(sorted(bad)) or 'dots only'})")
+
+    # ------------------------------------------------------------------ derived
+
+    @property
+    def seeds(self) -> list[int]:
+        """The seeds every planner runs, in order."""
+        return list(range(self.first_seed, self.first_seed + self.episodes))
+
+    def planner_config(self, name: str) -> PlannerConfig:
+        """The base ``planner`` config with its name set to ``name``."""
+        return dataclasses.replace(self.planner, name=name)
+
+
+def load_eval_config(source: str | Path | Mapping | None = None, overrides: list[str] | None = None) -> EvalConfig:
+    """:func:`torchprobe.config.load_config` for :class:`EvalConfig` (YAML path,
+    mapping or None for the defaults, then ``KEY=VALUE`` overrides)."""
+    return load_config(EvalConfig, source, overrides)
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, dict):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: d}
+
+
+def config_differences(saved: EvalConfig, new: EvalConfig, ignore: tuple[str, ...] = EXECUTION_FIELDS
+                       ) -> list[tuple[str, Any, Any]]:
+    """[(dotted field, saved value, new value)] where the two configs differ,
+    leaving out the ``ignore`` fields (top-level names)."""
+    a, b = _flatten(to_dict(saved)), _flatten(to_dict(new))
+    out = []
+    for k in sorted(set(a) | set(b)):
+        if k.split(".")[0] in ignore:
+            continue
+        if a.get(k) != b.get(k):
+            out.append((k, a.get(k), b.get(k)))
+    return out
