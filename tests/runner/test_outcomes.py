@@ -1,0 +1,67 @@
+"""The paper's qualitative lane-change results (Sec. V-A, V-B), in closed loop.
+
+All five scenes run once, together in one batch (probing planner, the shipped
+defaults, seed 0; each episode ends 2 s after the merge). What is checked is
+what the paper reports: who the ego merged in front of, the belief's ranking of
+φ₂, no collision. Two outcomes are not reproduced yet; they are strict xfails,
+so the day they start to hold the suite says so (see the README's Scenarios).
+"""
+import numpy as np
+import pytest
+
+from torchprobe.config import PlannerConfig
+from torchprobe.runner import LoopConfig, run_episodes
+
+SCENES = ["A.1", "A.2", "A.3", "B.1", "B.2"]
+
+
+@pytest.fixture(scope="module")
+def outcome():
+    cfg = PlannerConfig(name="probing", guesses=("warm", "coast"))
+    results = run_episodes(SCENES, cfg, seeds=[0] * len(SCENES), max_steps=150, loop=LoopConfig(), record=False)
+    return dict(zip(SCENES, results))
+
+
+def test_no_collision_and_every_scene_merges(outcome):
+    for scene, r in outcome.items():
+        assert not r.collision and r.success and r.fallbacks == 0, scene
+        assert r.min_distance > 3.0, scene  # centre to centre: never closer than alongside in the next lane
+
+
+def test_a1_merges_in_front_of_the_defensive_trailing_vehicle(outcome):
+    r = outcome["A.1"]
+    assert r.agent_defensive.tolist() == [True, False, False]
+    assert r.merged_ahead_of == 0 and r.merged_behind == 1
+    assert r.phi2_ranking[0] == 0  # and the belief ranks its safety weight highest
+    assert r.phi_mean[-1, 0, 1] > r.phi_mean[0, 0, 1] + 0.3  # learnt from its yielding, not the prior
+
+
+def test_a3_merges_behind_the_last_vehicle(outcome):
+    r = outcome["A.3"]
+    assert not r.agent_defensive.any()
+    assert r.merged_behind == 0 and r.merged_ahead_of == -1
+    # nobody yielded: no agent's φ₂ rose above the prior
+    assert (r.phi_mean[-1, :, 1] <= r.phi_mean[0, :, 1] + 0.05).all()
+
+
+def test_b_scenes_merge_safely(outcome):
+    # B.1: vehicle 1 is aggressive from 2 s on: "whatever is safe" (no collision, checked above)
+    # B.2: vehicle 1 is defensive until 7 s: the ego merges in front of it before the switch
+    r = outcome["B.2"]
+    assert r.merged_ahead_of == 0 and r.time_to_merge < 7.0
+
+
+@pytest.mark.xfail(strict=True, reason="not reproduced: the ego merges behind the trailing (aggressive) "
+                   "vehicle in A.2; it never probes the defensive middle vehicle (README, Scenarios)")
+def test_a2_merges_ahead_of_the_defensive_middle_vehicle(outcome):
+    r = outcome["A.2"]
+    assert r.merged_ahead_of == 1 and r.phi2_ranking[0] == 1
+
+
+@pytest.mark.xfail(strict=True, reason="not reproduced: in B.2 the ego has merged at 6.5 s, before the switch, "
+                   "after which both behaviours look alike from ahead (README, Scenarios)")
+def test_b2_belief_detects_the_switch():
+    cfg = PlannerConfig(name="probing", guesses=("warm", "coast"))
+    r = run_episodes("B.2", cfg, seeds=[0], max_steps=90, loop=LoopConfig(settle_time=None), record=False)[0]
+    phi2 = r.phi_mean[:, 0, 1]
+    assert phi2[69] > 0.6 and np.any(phi2[70:81] < 0.45)  # high before 7 s, low within about 1 s after
