@@ -485,3 +485,28 @@ def test_fast_paths_give_highway_envs_trajectories(monkeypatch):
                 checked += 1
                 conflicts += road.is_conflict_possible(vs[i], vs[j])
     assert checked == 20 * 28 and conflicts > 0
+
+
+def test_observed_keep_lane_follows_the_route_through_the_turn():
+    """A turning vehicle's 'keep' candidate runs along its route (through the turn),
+    not straight on past the end of its approach lane."""
+    from torchprobe.envs import make_env
+    from torchprobe.envs.observe import HistoryBuffer, observe
+
+    env = make_env("intersection")
+    env.reset(seed=0)
+    u = env.unwrapped
+    obs = observe(u, HistoryBuffer(7, 3), lane_points=12, lane_spacing=4.0)
+    cl = obs["lanes"]["centerlines"][0, :, 0]
+    turned = 0
+    for i in range(len(u.all_agents)):
+        if not obs["agent_mask"][0, i]:
+            continue
+        steps = np.linalg.norm(np.diff(cl[i], axis=0), axis=1)
+        assert np.allclose(steps, 4.0, atol=0.1)  # continuous, evenly spaced along the route
+        d0, d1 = cl[i][1] - cl[i][0], cl[i][-1] - cl[i][-2]
+        cosang = float(d0 @ d1 / np.linalg.norm(d0) / np.linalg.norm(d1))
+        if cosang < 0.5:  # direction changed by more than 60 degrees over 44 m
+            turned += 1
+    assert turned >= 1  # the fixed scene has left and right turners within reach
+    env.close()

@@ -22,9 +22,10 @@ segment (highway-env's LANE_LEFT: lower y, drawn above; so the top lane has no
 left), "right" the next higher. ``left_lane_offset=+1`` swaps them, for the
 convention "left = positive lateral offset" (counter-clockwise from the driving
 direction in the x-y frame, drawn below in highway-env).
-Headings are wrapped to [-π, π). Lane points past a lane's end continue its
-geometry (exact on the straight road; a branching road would need route-aware
-points). :func:`stack_observations` concatenates several along B, padding N.
+Headings are wrapped to [-π, π). A vehicle with a planned route (highway-env's
+``route``, as the intersection's IDM vehicles have) gets its 'keep' points along
+that route, through its turn; otherwise lane points past a lane's end continue
+its geometry (exact on the straight road). :func:`stack_observations` concatenates several along B, padding N.
 
 A :class:`HistoryBuffer` keeps the last H states per agent. Agents keep their
 slot for as long as they are on the road (by identity), new ones take the first
@@ -138,8 +139,24 @@ def agent_vehicles(env) -> list:
     return [v for v in env.road.vehicles if v is not env.vehicle]
 
 
+def _route_from_here(vehicle) -> list:
+    """The part of a vehicle's planned route (highway-env's ``ControlledVehicle.route``,
+    lane indices) from its current lane on, starting with the current lane itself;
+    [] for vehicles without a route."""
+    route = list(getattr(vehicle, "route", None) or [])
+    here = tuple(vehicle.lane_index)
+    for i, idx in enumerate(route):
+        if tuple(idx[:2]) == here[:2]:
+            return [here] + route[i + 1:]
+    return [here] + route if route else []
+
+
 def candidate_lanes(network, vehicle, points: int, spacing: float, left_lane_offset: int = -1):
     """Keep / left / right lanes of one vehicle.
+
+    A vehicle with a planned route (highway-env's IDM vehicles at the intersection)
+    gets its 'keep' points along that route, through the turn it is about to take;
+    others along their current lane, continued past its end.
 
     left_lane_offset: lane-index offset of the "left" lane (-1 or +1); "right" is the other.
     Returns centerlines (C=3, P, 2), widths (C,), mask (C,).
@@ -156,7 +173,12 @@ def candidate_lanes(network, vehicle, points: int, spacing: float, left_lane_off
             continue
         lane = network.get_lane((_from, _to, lane_id))
         s0, _ = lane.local_coordinates(vehicle.position)
-        centre[c] = [lane.position(s0 + k * spacing, 0.0) for k in range(points)]
+        route = _route_from_here(vehicle) if c == 0 else []
+        if len(route) > 1:
+            centre[c] = [network.position_heading_along_route(route, s0 + k * spacing, 0.0, vehicle.lane_index)[0]
+                         for k in range(points)]
+        else:
+            centre[c] = [lane.position(s0 + k * spacing, 0.0) for k in range(points)]
         widths[c] = lane.width_at(s0)
         mask[c] = True
     return centre, widths, mask

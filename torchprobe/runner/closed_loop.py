@@ -342,7 +342,7 @@ class ClosedLoop:
         committed = torch.tensor([ep.steps * dt < rc.commit_time for ep in eps], device=self.device)
         align = torch.where(committed, torch.tensor(math.inf, **kw), torch.tensor(rc.align_distance, **kw))
         if self._routes is not None:
-            reference = route_reference(obs.ego, self._routes, T, dt, speed, rc.route_speeds)
+            reference = route_reference(obs.ego, self._routes, T, dt, speed, rc.route_speeds, rc.route_accel)
         else:
             reference = build_reference(obs.ego, current, obs.agent_mask, T, dt, lane_y, speed, rc,
                                         origin_y if rc.hold == "origin" else None, align)

@@ -83,13 +83,14 @@ class ReferenceConfig:
     # intersection scenes: one candidate per target speed, as fractions of the route speed
     # (go through / slow down / stop: cross before or after the others, see runner/route.py)
     route_speeds: tuple[float, ...] = (1.0, 0.5, 0.0)
+    route_accel: float = 2.0  # [m/s²] largest speed change per second of a route candidate's speed profile
 
     def __post_init__(self):
         for name in ("progress_weight", "switch_cost"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"reference.{name}: expected a value >= 0, got {getattr(self, name)}")
         for name in ("lateral_time", "approach_time", "approach_speed", "align_distance", "slot_spacing",
-                     "max_speed", "lane_tolerance"):
+                     "max_speed", "lane_tolerance", "route_accel"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"reference.{name}: expected a value > 0, got {getattr(self, name)}")
         if self.desired_speed is not None and not self.desired_speed >= 0:
