@@ -30,7 +30,8 @@ def test_run_writes_results_config_and_report(tmp_path, capsys):
     assert cfg["scene"] == "A.1" and cfg["loop"]["predictor"] == "glk_speed"
     out = capsys.readouterr().out
     assert "results.jsonl" in out and "tensorboard --logdir" in out
-    assert "Success" in (folder / "summary.md").read_text()
+    summary = (folder / "summary.md").read_text()
+    assert "Success" in summary and "Time to merge" in summary and "Time to cross" not in summary
     gifs = list((folder / "tensorboard").rglob("*.gif"))
     assert len(gifs) == 1  # video_episodes = 1: the first seed only
     assert Image.open(gifs[0]).n_frames == 4

@@ -113,8 +113,10 @@ def write_report(folder: Path, cfg: RunConfig, results: list) -> dict:
     {"summary": text, "files": [...], "tensorboard": command or None}."""
     from .evaluation.table import INTERSECTION_METRICS, LANE_CHANGE_METRICS, summarize
 
+    from .envs.registration import is_intersection
+
     rows = [r.to_dict() for r in results]
-    metrics = INTERSECTION_METRICS if "time_to_cross" in rows[0] else LANE_CHANGE_METRICS
+    metrics = INTERSECTION_METRICS if is_intersection(cfg.scene) else LANE_CHANGE_METRICS
     table = summarize(rows, metrics)
     text = format_summary(rows) + "\n\n" + table.to_markdown()
     (folder / "summary.md").write_text(text + "\n")
@@ -139,11 +141,11 @@ def write_report(folder: Path, cfg: RunConfig, results: list) -> dict:
 
 
 def format_summary(rows: list[dict]) -> str:
-    head = ("| seed | success | collision | time to merge [s] | merged ahead of | merged behind | "
+    head = ("| seed | success | collision | time to merge / cross [s] | merged ahead of | merged behind | "
             "final φ₂ per agent | min distance [m] | fallbacks | planner ms/step |")
     lines = [head, "|---:|---|---|---:|---:|---:|---|---:|---:|---:|"]
     for d in rows:
-        ttm = d.get("time_to_cross", d.get("time_to_merge"))
+        ttm = d.get("time_to_cross") if d.get("time_to_cross") is not None else d.get("time_to_merge")
         phi = d.get("phi_mean") or []
         phi2 = ", ".join(f"{p[1]:.2f}" for p in phi[-1]) if phi else "-"
         lines.append(f"| {d['seed']} | {d['success']} | {d['collision']} | "

@@ -46,10 +46,10 @@ import numpy as np
 
 from . import video as _video
 
-EVAL_SCALARS = ("success", "collision", "time_to_merge", "gap_ahead", "gap_behind", "mean_speed", "mean_jerk",
-                "mean_angular_jerk", "min_distance", "duration")
-HPARAM_METRICS = ("time_to_merge", "gap_ahead", "gap_behind", "mean_speed", "mean_jerk", "mean_angular_jerk",
-                  "min_distance", "fallbacks", "constraint_violation", "planner_ms")
+EVAL_SCALARS = ("success", "collision", "time_to_merge", "time_to_cross", "gap_ahead", "gap_behind",
+                "mean_speed", "mean_jerk", "mean_angular_jerk", "min_distance", "duration")
+HPARAM_METRICS = ("time_to_merge", "time_to_cross", "gap_ahead", "gap_behind", "mean_speed", "mean_jerk",
+                  "mean_angular_jerk", "min_distance", "fallbacks", "constraint_violation", "planner_ms")
 
 
 @dataclass
