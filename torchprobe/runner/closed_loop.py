@@ -348,6 +348,7 @@ class ClosedLoop:
                                         origin_y if rc.hold == "origin" else None, align)
         ego = EgoState(obs.ego)
 
+        predicted = mixture  # the next step's belief update weighs the predictor's own p_k
         if self._belief_probs:
             mixture = dataclasses.replace(mixture, probs=belief_mode_probs(
                 self._belief, mixture, agents_ref, self._intended_path(obs.ego, T, dt), oc))
@@ -413,7 +414,7 @@ class ClosedLoop:
 
         self._warm = shift_controls(controls)
         self._chosen = chosen_t
-        self._prev_pred = mixture
+        self._prev_pred = predicted
         self._prev_agents = agents_ref
         self._prev_path = states[:, 1:, :2]
         self._t += 1
