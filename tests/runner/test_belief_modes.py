@@ -71,3 +71,26 @@ def test_mode_likelihoods_replace_the_position_likelihood():
     _, step3 = update_belief(belief, pred, agents, ego, observed, seen, cfg, obj, g)
     assert torch.allclose(step2.log_likelihood, step3.log_likelihood)
     assert math.isfinite(float(step2.log_likelihood.sum()))
+
+
+def test_next_belief_update_uses_the_predictors_probabilities(monkeypatch):
+    """The planner gets belief-weighted mode probabilities; the belief's own next update
+    must see the predictor's (else the belief enters its own update twice)."""
+    import torchprobe.runner.closed_loop as cl
+    from torchprobe.config import PlannerConfig
+
+    seen = {}
+
+    def uniform(belief, prediction, agents, ego_path, objective):
+        seen["predictor_probs"] = prediction.probs.clone()
+        return torch.full_like(prediction.probs, 1.0 / prediction.probs.shape[-1])
+
+    monkeypatch.setattr(cl, "belief_mode_probs", uniform)
+    loop = cl.ClosedLoop("A.1", PlannerConfig(name="probing", iterations=2, guesses=("coast",)),
+                         belief_cfg=BeliefConfig(num_particles=16), record=False)
+    loop.reset([0], max_steps=2)
+    loop.step()
+    assert torch.equal(loop._prev_pred.probs, seen["predictor_probs"])
+    assert not torch.allclose(loop._prev_pred.probs, torch.full_like(loop._prev_pred.probs, 1 / 3))
+    for ep in loop.episodes:
+        ep.env.close()
