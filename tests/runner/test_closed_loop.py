@@ -170,7 +170,8 @@ def test_finished_episode_leaves_the_batch():
     assert r0.phi_mean.shape[0] == 6 and r1.phi_mean.shape[0] == 11
     (alone,) = run_episodes("A.2", cfg("no_probing"), seeds=[5], belief_cfg=BELIEF, max_steps=10,
                             reference_cfg=ReferenceConfig(candidates="lane"))
-    assert comparable(alone) == comparable(r1)
+    # the batch shrinks from 2 rows to 1 mid-episode: float32 reductions may round differently
+    assert_close(comparable(alone), comparable(r1))
 
 
 # --------------------------------------------------------------------------- pieces
