@@ -14,6 +14,7 @@ and prints the summary, the files and the command that opens the dashboard.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import time
@@ -47,7 +48,7 @@ class RunConfig:
     video_episodes: int = 1
     dashboard: bool = True
     # two initial guesses in closed loop: the warm start does most of the work (the same
-    # outcomes as four on the paper's scenes, measured; half the rows per solve)
+    # outcomes as four in A.1, A.2, A.3 and B.2 at seed 0, measured; half the rows per solve)
     planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(guesses=("warm", "coast")))
     loop: LoopConfig = field(default_factory=LoopConfig)
 
@@ -164,7 +165,7 @@ def add_run_command(sub) -> None:
         epilog="examples:\n  torchprobe run\n  torchprobe run --config configs/scene_A1.yaml\n"
                "  torchprobe run --scene A.3 --set planner.name=no_probing --seeds 0-4\n"
                "  torchprobe run --set loop.reference.progress_weight=2 --print-config",
-        formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", help="YAML preset, e.g. configs/scene_A2.yaml (default: embedded defaults)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a field, e.g. --set planner.name=no_probing or --set loop.predictor=glk "

@@ -68,8 +68,6 @@ import numpy as np
 from gymnasium import spaces
 
 from highway_env import utils as he_utils
-from highway_env.envs.common.abstract import AbstractEnv
-from highway_env.envs.common.action import action_factory
 from highway_env.envs.common.observation import ObservationType
 from highway_env.envs.intersection_env import IntersectionEnv as _HighwayIntersectionEnv
 from highway_env.road.lane import AbstractLane
@@ -80,6 +78,8 @@ from highway_env.vehicle.graphics import VehicleGraphics
 from highway_env.vehicle.kinematics import Vehicle
 
 from ..config import ConfigError
+from .observe import vehicle_state
+from .scene_env import SceneEnv
 from .lane_change import EgoVehicle
 
 #: Approach names, indexed by highway-env's corner number k (nodes o<k>, ir<k>, il<k>).
@@ -655,10 +655,6 @@ class _StateObservation(ObservationType):
         return out
 
 
-def _state(v: Vehicle) -> np.ndarray:
-    h = (v.heading + np.pi) % (2 * np.pi) - np.pi
-    return np.array([v.position[0], v.position[1], h, v.speed], dtype=float)
-
 
 def _is_leaving(v: Vehicle) -> bool:
     """highway-env's IntersectionEnv._clear_vehicles rule."""
@@ -666,7 +662,7 @@ def _is_leaving(v: Vehicle) -> bool:
             and v.lane.local_coordinates(v.position)[0] >= v.lane.length - _REMOVE_BEFORE_END)
 
 
-class IntersectionEnv(AbstractEnv):
+class IntersectionEnv(SceneEnv):
     """The intersection scene (see the module docstring).
 
     Args:
@@ -694,11 +690,13 @@ class IntersectionEnv(AbstractEnv):
         3 east).
     """
 
-    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
+    scene_class = IntersectionConfig
+    observation_class = _StateObservation
+    centering = (0.5, 0.6)  # the ego drawn below the centre: the box ahead of it in view
 
-    #: Highway-env config keys that IntersectionConfig sets and a user dict may not.
-    _DERIVED_KEYS = ("simulation_frequency", "policy_frequency", "action", "duration", "observation",
-                     "screen_width", "screen_height", "scaling", "show_trajectories", "offroad_terminal")
+    @classmethod
+    def make_scene(cls, name: str) -> IntersectionConfig:
+        return intersection_scene(name)
 
     def __init__(self, config: Any = None, render_mode: Optional[str] = None) -> None:
         self._agents: list[IntersectionIDMVehicle] = []
@@ -709,84 +707,7 @@ class IntersectionEnv(AbstractEnv):
         self._seeded = False
         super().__init__(config, render_mode)
 
-    # ---------------------------------------------------------------- configuration
-
-    @classmethod
-    def default_config(cls) -> dict:
-        config = super().default_config()
-        config.update({"scene": IntersectionConfig(), "render_agent": True})
-        cls._sync(config)
-        return config
-
-    @staticmethod
-    def _sync(config: dict) -> None:
-        """Write the highway-env keys that follow from the scene config."""
-        scene: IntersectionConfig = config["scene"]
-        config.update({
-            "simulation_frequency": scene.simulation_frequency,
-            "policy_frequency": scene.policy_frequency,
-            "duration": scene.duration,
-            "observation": {"type": "torchprobe_states"},
-            "action": {"type": "ContinuousAction",
-                       "acceleration_range": tuple(scene.ego_acceleration_range),
-                       "steering_range": tuple(scene.ego_steering_range),
-                       "speed_range": tuple(scene.ego_speed_range),
-                       "longitudinal": True, "lateral": True, "dynamical": False, "clip": True},
-            "screen_width": scene.screen_width,
-            "screen_height": scene.screen_height,
-            "scaling": scene.scaling,
-            "centering_position": [0.5, 0.6],
-            "show_trajectories": scene.show_trajectories,
-            "offroad_terminal": scene.offroad_terminal,
-        })
-
-    def configure(self, config: Any) -> None:
-        if config is None:
-            config = {}
-        elif isinstance(config, (IntersectionConfig, str)):
-            config = {"scene": config}
-        else:
-            config = dict(config)
-        bad = [k for k in self._DERIVED_KEYS if k in config]
-        if bad:
-            raise ConfigError(f"IntersectionEnv: set {bad} through the IntersectionConfig ('scene'), not directly")
-        if "scene" in config:
-            scene = config["scene"]
-            if isinstance(scene, str):
-                scene = intersection_scene(scene)
-            elif isinstance(scene, Mapping):
-                scene = IntersectionConfig.from_dict(scene)
-            elif not isinstance(scene, IntersectionConfig):
-                raise ConfigError(f"IntersectionEnv: 'scene' must be an IntersectionConfig, name or dict, "
-                                  f"got {type(scene)}")
-            config["scene"] = scene
-        super().configure(config)
-        self._sync(self.config)
-
-    @property
-    def scene(self) -> IntersectionConfig:
-        """The scene config in force."""
-        return self.config["scene"]
-
-    def update_metadata(self, video_real_time_ratio: int = 2) -> None:
-        # AbstractEnv writes render_fps into the class-level dict shared by every scene
-        frames = self.config["simulation_frequency"] if self._record_video_wrapper else self.config["policy_frequency"]
-        self.metadata = {**type(self).metadata, "render_fps": video_real_time_ratio * frames}
-
-    def define_spaces(self) -> None:
-        self.observation_type = _StateObservation(self)
-        self.action_type = action_factory(self, self.config["action"])
-        self.observation_space = self.observation_type.space()
-        self.action_space = self.action_type.space()
-
     # ---------------------------------------------------------------- episode
-
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
-        if seed is None and not self._seeded:
-            seed = self.scene.seed  # None: gymnasium draws one from entropy
-        if seed is not None:
-            self._seeded = True
-        return super().reset(seed=seed, options=options)
 
     def _reset(self) -> None:
         cfg = self.scene
@@ -851,10 +772,6 @@ class IntersectionEnv(AbstractEnv):
     # ---------------------------------------------------------------- bookkeeping
 
     @property
-    def ego(self) -> Vehicle:
-        return self.vehicle
-
-    @property
     def all_agents(self) -> tuple:
         """The N vehicles placed at reset, in index order, removed ones included."""
         return tuple(self._agents)
@@ -876,8 +793,8 @@ class IntersectionEnv(AbstractEnv):
     def vehicle_states(self) -> np.ndarray:
         """(1 + N, 4) [x, y, heading, speed], ego first, float64; NaN rows for removed agents."""
         present = self.agent_present()
-        rows = [_state(self.vehicle)]
-        rows += [_state(a) if p else np.full(4, np.nan) for a, p in zip(self._agents, present)]
+        rows = [vehicle_state(self.vehicle)]
+        rows += [vehicle_state(a) if p else np.full(4, np.nan) for a, p in zip(self._agents, present)]
         return np.stack(rows)
 
     @property
@@ -956,28 +873,6 @@ class IntersectionEnv(AbstractEnv):
         return self.step_count >= self.scene.duration_steps
 
     # ---------------------------------------------------------------- helpers
-
-    def action_from_controls(self, acceleration: float, yaw_rate: float) -> np.ndarray:
-        """The normalised action that gives the ego this acceleration [m/s²] and yaw rate [rad/s].
-
-        Inverts the kinematic bicycle at the ego's current speed,
-        ψ̇ = v sin β / (L/2), tan δ = 2 tan β, and the linear maps onto the
-        action ranges; values out of range are clipped. At standstill the yaw
-        rate cannot be produced and the steering is 0. (Same as LaneChangeEnv's.)
-        """
-        cfg = self.scene
-        v = max(float(self.vehicle.speed), 0.0)
-        if v < 1e-6:
-            delta = 0.0
-        else:
-            sin_beta = np.clip(yaw_rate * 0.5 * self.vehicle.LENGTH / v, -1.0, 1.0)
-            delta = float(np.arctan(2.0 * np.tan(np.arcsin(sin_beta))))
-        a_lo, a_hi = cfg.ego_acceleration_range
-        d_lo, d_hi = cfg.ego_steering_range
-        act = np.array([2.0 * (acceleration - a_lo) / (a_hi - a_lo) - 1.0,
-                        2.0 * (delta - d_lo) / (d_hi - d_lo) - 1.0])
-        return np.clip(act, -1.0, 1.0).astype(np.float32)
-
 
 __all__ = [
     "APPROACHES", "TURNS", "BOX_HALF_SIZE", "IntersectionConfig", "IntersectionRandomization",

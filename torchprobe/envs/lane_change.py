@@ -42,8 +42,6 @@ from typing import Any, Mapping, Optional
 import numpy as np
 from gymnasium import spaces
 
-from highway_env.envs.common.abstract import AbstractEnv
-from highway_env.envs.common.action import action_factory
 from highway_env.envs.common.observation import ObservationType
 from highway_env.road.lane import AbstractLane
 from highway_env.road.road import Road, RoadNetwork
@@ -51,6 +49,8 @@ from highway_env.vehicle.graphics import VehicleGraphics
 from highway_env.vehicle.kinematics import Vehicle
 
 from ..config import ConfigError
+from .observe import vehicle_state
+from .scene_env import SceneEnv
 from .reward_driver import PHI_AGGRESSIVE, PHI_DEFENSIVE, DriverConfig, RewardDriver
 
 #: Lane width of highway-env's straight road [m].
@@ -319,12 +319,8 @@ class _StateObservation(ObservationType):
         return env.vehicle_states().astype(np.float32)
 
 
-def _state(v: Vehicle) -> np.ndarray:
-    h = (v.heading + np.pi) % (2 * np.pi) - np.pi
-    return np.array([v.position[0], v.position[1], h, v.speed], dtype=float)
 
-
-class LaneChangeEnv(AbstractEnv):
+class LaneChangeEnv(SceneEnv):
     """The lane-change scene (see the module docstring).
 
     Args:
@@ -353,11 +349,12 @@ class LaneChangeEnv(AbstractEnv):
         agent_crashed (N,).
     """
 
-    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
+    scene_class = LaneChangeConfig
+    observation_class = _StateObservation
 
-    #: Highway-env config keys that LaneChangeConfig sets and a user dict may not.
-    _DERIVED_KEYS = ("simulation_frequency", "policy_frequency", "action", "duration", "observation",
-                     "screen_width", "screen_height", "scaling", "show_trajectories", "offroad_terminal")
+    @classmethod
+    def make_scene(cls, name: str) -> LaneChangeConfig:
+        return lane_change_scene(name)
 
     def __init__(self, config: Any = None, render_mode: Optional[str] = None) -> None:
         self.agents: list[RewardDriver] = []
@@ -366,84 +363,7 @@ class LaneChangeEnv(AbstractEnv):
         self._seeded = False
         super().__init__(config, render_mode)
 
-    # ---------------------------------------------------------------- configuration
-
-    @classmethod
-    def default_config(cls) -> dict:
-        config = super().default_config()
-        config.update({"scene": LaneChangeConfig(), "render_agent": True})
-        cls._sync(config)
-        return config
-
-    @staticmethod
-    def _sync(config: dict) -> None:
-        """Write the highway-env keys that follow from the scene config."""
-        scene: LaneChangeConfig = config["scene"]
-        config.update({
-            "simulation_frequency": scene.simulation_frequency,
-            "policy_frequency": scene.policy_frequency,
-            "duration": scene.duration,
-            "observation": {"type": "torchprobe_states"},
-            "action": {"type": "ContinuousAction",
-                       "acceleration_range": tuple(scene.ego_acceleration_range),
-                       "steering_range": tuple(scene.ego_steering_range),
-                       "speed_range": tuple(scene.ego_speed_range),
-                       "longitudinal": True, "lateral": True, "dynamical": False, "clip": True},
-            "screen_width": scene.screen_width,
-            "screen_height": scene.screen_height,
-            "scaling": scene.scaling,
-            "centering_position": [0.5, 0.5],
-            "show_trajectories": scene.show_trajectories,
-            "offroad_terminal": scene.offroad_terminal,
-        })
-
-    def configure(self, config: Any) -> None:
-        if config is None:
-            config = {}
-        elif isinstance(config, (LaneChangeConfig, str)):
-            config = {"scene": config}
-        else:
-            config = dict(config)
-        bad = [k for k in self._DERIVED_KEYS if k in config]
-        if bad:
-            raise ConfigError(f"LaneChangeEnv: set {bad} through the LaneChangeConfig ('scene'), not directly")
-        if "scene" in config:
-            scene = config["scene"]
-            if isinstance(scene, str):
-                scene = lane_change_scene(scene)
-            elif isinstance(scene, Mapping):
-                scene = LaneChangeConfig.from_dict(scene)
-            elif not isinstance(scene, LaneChangeConfig):
-                raise ConfigError(f"LaneChangeEnv: 'scene' must be a LaneChangeConfig, name or dict, got {type(scene)}")
-            config["scene"] = scene
-        super().configure(config)
-        self._sync(self.config)
-
-    @property
-    def scene(self) -> LaneChangeConfig:
-        """The scene config in force."""
-        return self.config["scene"]
-
-    def update_metadata(self, video_real_time_ratio: int = 2) -> None:
-        # AbstractEnv writes render_fps into the class-level dict shared by every
-        # highway-env scene; keep a per-instance copy instead.
-        frames = self.config["simulation_frequency"] if self._record_video_wrapper else self.config["policy_frequency"]
-        self.metadata = {**type(self).metadata, "render_fps": video_real_time_ratio * frames}
-
-    def define_spaces(self) -> None:
-        self.observation_type = _StateObservation(self)
-        self.action_type = action_factory(self, self.config["action"])
-        self.observation_space = self.observation_type.space()
-        self.action_space = self.action_type.space()
-
     # ---------------------------------------------------------------- episode
-
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
-        if seed is None and not self._seeded:
-            seed = self.scene.seed  # None: gymnasium draws one from entropy
-        if seed is not None:
-            self._seeded = True
-        return super().reset(seed=seed, options=options)
 
     def _reset(self) -> None:
         cfg = self.scene
@@ -499,16 +419,12 @@ class LaneChangeEnv(AbstractEnv):
     # ---------------------------------------------------------------- bookkeeping
 
     @property
-    def ego(self) -> Vehicle:
-        return self.vehicle
-
-    @property
     def target_lane_index(self) -> tuple[str, str, int]:
         return (*ROAD_NODES, self.scene.target_lane)
 
     def vehicle_states(self) -> np.ndarray:
         """(1 + N, 4) [x, y, heading, speed], ego first, float64."""
-        return np.stack([_state(v) for v in [self.vehicle, *self.agents]])
+        return np.stack([vehicle_state(v) for v in [self.vehicle, *self.agents]])
 
     def ego_in_target_lane(self) -> bool:
         """Whether all four corners of the ego's body lie inside the target lane."""
@@ -549,24 +465,3 @@ class LaneChangeEnv(AbstractEnv):
         return self.step_count >= self.scene.duration_steps
 
     # ---------------------------------------------------------------- helpers
-
-    def action_from_controls(self, acceleration: float, yaw_rate: float) -> np.ndarray:
-        """The normalised action that gives the ego this acceleration [m/s²] and yaw rate [rad/s].
-
-        Inverts the kinematic bicycle at the ego's current speed,
-        ψ̇ = v sin β / (L/2), tan δ = 2 tan β, and the linear maps onto the
-        action ranges; values out of range are clipped. At standstill the yaw
-        rate cannot be produced and the steering is 0.
-        """
-        cfg = self.scene
-        v = max(float(self.vehicle.speed), 0.0)
-        if v < 1e-6:
-            delta = 0.0
-        else:
-            sin_beta = np.clip(yaw_rate * 0.5 * self.vehicle.LENGTH / v, -1.0, 1.0)
-            delta = float(np.arctan(2.0 * np.tan(np.arcsin(sin_beta))))
-        a_lo, a_hi = cfg.ego_acceleration_range
-        d_lo, d_hi = cfg.ego_steering_range
-        act = np.array([2.0 * (acceleration - a_lo) / (a_hi - a_lo) - 1.0,
-                        2.0 * (delta - d_lo) / (d_hi - d_lo) - 1.0])
-        return np.clip(act, -1.0, 1.0).astype(np.float32)

@@ -44,7 +44,8 @@ import numpy as np
 LANE_ORDER = ("keep", "left", "right")
 
 
-def _state(v) -> np.ndarray:
+def vehicle_state(v) -> np.ndarray:
+    """[x, y, heading wrapped to [-π, π), speed] of a highway-env vehicle, float64 (4,)."""
     h = (float(v.heading) + np.pi) % (2 * np.pi) - np.pi
     return np.array([v.position[0], v.position[1], h, v.speed], dtype=float)
 
@@ -103,7 +104,7 @@ class HistoryBuffer:
         self._mask[:, -1] = False
         for i, v in enumerate(self._slots):
             if v is not None:
-                self._states[i, -1] = _state(v)
+                self._states[i, -1] = vehicle_state(v)
                 self._mask[i, -1] = True
 
     def record_env(self, env) -> bool:
@@ -216,7 +217,7 @@ def observe(env, history_buffer: HistoryBuffer, *, lane_points: int = 12, lane_s
         "history": history[None],
         "history_mask": history_mask[None],
         "agent_mask": agent_mask[None],
-        "ego": _state(u.vehicle)[None],
+        "ego": vehicle_state(u.vehicle)[None],
         "lanes": {"centerlines": centre[None], "widths": widths[None], "mask": lmask[None]},
         "dt": 1.0 / float(u.config["policy_frequency"]),
     }

@@ -31,7 +31,7 @@ Definitions:
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Optional
 
 import numpy as np
@@ -237,10 +237,8 @@ def result_from_dict(d: dict) -> EpisodeResult:
     """An :class:`EpisodeResult` from a results line (:meth:`EpisodeResult.to_dict`):
     arrays back to numpy, None back to NaN for float metrics; unknown keys are
     ignored (lines written by newer versions), missing optional ones defaulted."""
-    import dataclasses
-
     kw = {}
-    for f in dataclasses.fields(EpisodeResult):
+    for f in fields(EpisodeResult):
         if f.name not in d:
             continue
         v = d[f.name]
