@@ -14,3 +14,5 @@ backend: local
 metrics: intersection
 planner:                 # the tuned defaults (configs/planner_*.yaml), with two initial guesses:
   guesses: [warm, coast] # the warm start does most of the work in closed loop (same outcomes, half the rows)
+  objective:             # the route runs along -y: track along / across it, not in world x / y
+    utility: {frame: reference}

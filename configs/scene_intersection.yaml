@@ -5,3 +5,5 @@ seeds: "0"
 planner:
   name: probing
   guesses: [warm, coast]
+  objective:             # the route runs along -y: track along / across it, not in world x / y
+    utility: {frame: reference}

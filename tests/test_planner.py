@@ -247,5 +247,11 @@ def test_candidate_cost_ranks_candidates():
     assert int(free.diagnostics.chosen[0]) == 0
     paid = Planner(cfg).plan(s.ego, refs, s.prediction, candidate_cost=torch.tensor([[1e6, 0.0]]))
     assert int(paid.diagnostics.chosen[0]) == 1
+    # the scores are the returned plan's objective for the chosen candidate, plus its selection cost
+    sc = paid.diagnostics.candidate_scores
+    assert sc.shape == (1, 2) and int(sc.argmin(1)[0]) == 1
+    assert float(sc[0, 1]) == pytest.approx(float(paid.diagnostics.total[0]), rel=1e-6)
+    torch.testing.assert_close(paid.diagnostics.candidate_scores - free.diagnostics.candidate_scores,
+                               torch.tensor([[1e6, 0.0]], dtype=sc.dtype))
     with pytest.raises(ValueError, match="candidate_cost"):
         Planner(cfg).plan(s.ego, refs, s.prediction, candidate_cost=torch.zeros(1, 3))

@@ -77,13 +77,24 @@ class BarrierConfig:
 class UtilityConfig:
     """Tracking cost Σ |x - x̄|²_Q + |u|²_R with diagonal Q and R (DESIGN.md item 2)."""
 
-    # [x 1/m², y 1/m², θ 1/rad², v s²/m²]; x is weighted lightly because the
-    # reference's x is only where the ego would be at the desired speed: speed
-    # tracking carries that intent, and the ego must be free to open or close gaps.
-    q: tuple[float, float, float, float] = (0.05, 0.5, 0.5, 0.5)
+    # [x (along) 1/m², y (across) 1/m², θ 1/rad², v s²/m²], the position error in
+    # world x / y or in the reference's frame (``frame``, torchprobe.tracking);
+    # on a road along +x the first is along it. Along is weighted lightly because
+    # the reference's position along the path is only where the ego would be at
+    # the desired speed: speed tracking carries that intent, and the ego must be
+    # free to open or close gaps. Across is 2 (was 0.5): at 0.5 the ego would
+    # straddle the lane line for the rest of an episode beside drivers who do
+    # not yield (the information term outweighed the lateral error); at 2 it
+    # drops back behind them instead (A.3, tests/runner/test_outcomes.py).
+    q: tuple[float, float, float, float] = (0.05, 2.0, 0.5, 0.5)
+    # "world": the position error in x / y (roads along +x); "reference": along
+    # and across the reference's heading (routes in any direction)
+    frame: Literal["world", "reference"] = "world"
     r: tuple[float, float] = (0.1, 1.0)  # [a s⁴/m², ω s²/rad²]
 
     def check(self, path: str) -> None:
+        if self.frame not in ("world", "reference"):
+            raise ConfigError(f"{path}.frame: expected 'world' or 'reference', got {self.frame!r}")
         for name in ("q", "r"):
             for i, v in enumerate(getattr(self, name)):
                 _non_negative(path, f"{name}[{i}]", v)
@@ -94,7 +105,13 @@ class BehaviourConfig:
     """The ego's model of the agents (DESIGN.md items 6-7)."""
 
     rationality: float = 0.2  # λ [1/reward]; R sums 25 steps of m-scale features
-    distance_cap: float = 10.0  # [m] d_max of the smooth saturation d_max tanh(d/d_max)
+    # [m] d_max of the smooth saturation d_max tanh(d/d_max). 20, not 10: over the
+    # 2.5 s horizon a cap of 10 flattens the distance a yielding driver gains from a
+    # car 7 m ahead so much that even a defensive φ = (0.2, 0.6, 0.2) "prefers" to
+    # hold its speed, and no particle predicts the yield the ego then observes
+    # (measured in A.1: p̂(yield) 0.68 for defensive, 0.01 for aggressive at 20;
+    # both ~0 at 10, and the belief hardly moved).
+    distance_cap: float = 20.0
 
     def check(self, path: str) -> None:
         _positive(path, "rationality", self.rationality)

@@ -64,15 +64,16 @@ def test_modes_are_retimed_keep_path(build):
 def test_observed_braking_raises_the_yield_mode(build):
     p = make_predictor("glk_speed")
     state = p(_obs(build, [6.0, 6.0], [6.0, 6.0])).state
-    # agent 0 braked at -2.5 m/s² during the step, agent 1 held its speed
-    out = p(_obs(build, [6.0 - 0.25, 6.0], [6.0, 6.0]), state)
+    # agent 0 braked at the yield mode's deceleration during the step, agent 1 held its speed
+    acc = torch.tensor(p.config.accelerations, dtype=torch.float64)
+    braked = 6.0 + float(acc[0]) * 0.1
+    out = p(_obs(build, [braked, 6.0], [6.0, 6.0]), state)
     probs, ll = out.mixture.probs[0], out.mode_log_likelihood[0]
     assert out.mode_log_likelihood_mask.all()
     assert probs[0].argmax() == 0 and probs[1].argmax() == 1
     # the likelihood is the Gaussian of the observed speed around each mode's 1-step speed
     sig = p.config.speed_sigma
-    want = -0.5 * ((5.75 - torch.tensor([5.75, 6.0, 6.15], dtype=torch.float64)) / sig) ** 2 \
-        - math.log(sig * math.sqrt(2 * math.pi))
+    want = -0.5 * ((braked - (6.0 + acc * 0.1)) / sig) ** 2 - math.log(sig * math.sqrt(2 * math.pi))
     assert torch.allclose(ll[0], want, atol=1e-9)
     assert (probs >= p.config.floor - 1e-12).all()
 

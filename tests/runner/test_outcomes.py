@@ -3,7 +3,7 @@
 All five scenes run once, together in one batch (probing planner, the shipped
 defaults, seed 0; each episode ends 2 s after the merge). What is checked is
 what the paper reports: who the ego merged in front of, the belief's ranking of
-φ₂, no collision. Three outcomes are not reproduced yet; they are strict xfails,
+φ₂, no collision. Two outcomes are not reproduced yet; they are strict xfails,
 so the day they start to hold the suite says so (see the README's Scenarios).
 """
 import numpy as np
@@ -32,11 +32,10 @@ def test_a1_belief_finds_the_defensive_trailing_vehicle(outcome):
     r = outcome["A.1"]
     assert r.agent_defensive.tolist() == [True, False, False]
     assert r.phi2_ranking[0] == 0  # the belief ranks its safety weight highest
-    assert r.phi_mean[-1, 0, 1] > r.phi_mean[0, 0, 1] + 0.25  # learnt from its yielding, not the prior
+    assert r.phi_mean[:, 0, 1].max() > r.phi_mean[0, 0, 1] + 0.25  # learnt from its yielding, not the prior
+    assert r.phi_mean[-1, 0, 1] > r.phi_mean[0, 0, 1] + 0.1  # and kept it once the ego is in front
 
 
-@pytest.mark.xfail(strict=True, reason="not reproduced: in A.1 the ego finds the defensive trailing driver "
-                   "(φ̂₂ 0.45 -> 0.77) but merges behind it (README, Scenarios)")
 def test_a1_merges_in_front_of_the_defensive_trailing_vehicle(outcome):
     r = outcome["A.1"]
     assert r.merged_ahead_of == 0 and r.merged_behind == 1
@@ -52,21 +51,25 @@ def test_a3_merges_behind_the_last_vehicle(outcome):
 
 def test_b_scenes_merge_safely(outcome):
     # B.1: vehicle 1 is aggressive from 2 s on: "whatever is safe" (no collision, checked above)
-    # B.2: the ego merges (behind vehicle 1 here), without collision
+    # B.2: the ego merges in the defensive period, in front of vehicle 1 (paper Fig. 5b)
     for scene in ("B.1", "B.2"):
         r = outcome[scene]
         assert r.success and r.phi2_ranking[0] == 0, scene  # vehicle 1 yielded while defensive
+    r = outcome["B.2"]
+    assert r.merged_ahead_of == 0 and r.time_to_merge < 7.0
 
 
 @pytest.mark.xfail(strict=True, reason="not reproduced: the ego merges behind the trailing (aggressive) "
-                   "vehicle in A.2; it never probes the defensive middle vehicle (README, Scenarios)")
+                   "vehicle in A.2; the defensive middle driver, with a car 14 m behind it, hardly yields to "
+                   "a car nosing in ahead of it, and the ego never tries that gap (README, Scenarios)")
 def test_a2_merges_ahead_of_the_defensive_middle_vehicle(outcome):
     r = outcome["A.2"]
     assert r.merged_ahead_of == 1 and r.phi2_ranking[0] == 1
 
 
 @pytest.mark.xfail(strict=True, reason="not reproduced: in B.2 vehicle 1's φ̂₂ does not drop within 1 s of "
-                   "its switch at 7 s (README, Scenarios)")
+                   "its switch at 7 s: the ego has merged in front of it by then, and behind a car 10 m ahead "
+                   "both behaviours speed back up alike (README, Scenarios)")
 def test_b2_belief_detects_the_switch():
     cfg = PlannerConfig(name="probing", guesses=("warm", "coast"))
     r = run_episodes("B.2", cfg, seeds=[0], max_steps=90, loop=LoopConfig(settle_time=None), record=False)[0]

@@ -107,6 +107,7 @@ class _SceneData:
     probs: np.ndarray  # (N', K)
     q: np.ndarray  # (4,)
     r: np.ndarray  # (2,)
+    frame: str  # utility position-error frame ("world" / "reference")
     dt: float
     alpha1: float
     alpha2: float
@@ -136,6 +137,7 @@ def _scene_data(scene: PreparedScene, index: int) -> _SceneData:
         probs=_np(p.probs[index])[keep],
         q=_np(scene.q),
         r=_np(scene.r),
+        frame=cfg.utility.frame,
         dt=float(cfg.dt),
         alpha1=float(cfg.alpha1),
         alpha2=float(cfg.alpha2),
@@ -182,7 +184,11 @@ def _objective_expr(ca, d: _SceneData, xs: Sequence, us: Sequence):
     if d.alpha1 != 0.0:
         E = X - ca.DM(d.reference[1:])
         e_th = ca.atan2(ca.sin(E[:, 2]), ca.cos(E[:, 2]))
-        util = (d.q[0] * ca.sumsqr(E[:, 0]) + d.q[1] * ca.sumsqr(E[:, 1]) + d.q[2] * ca.sumsqr(e_th)
+        e_al, e_ac = E[:, 0], E[:, 1]
+        if d.frame == "reference":  # along / across the reference heading, as torchprobe.tracking
+            c, s = ca.DM(np.cos(d.reference[1:, 2])), ca.DM(np.sin(d.reference[1:, 2]))
+            e_al, e_ac = c * E[:, 0] + s * E[:, 1], -s * E[:, 0] + c * E[:, 1]
+        util = (d.q[0] * ca.sumsqr(e_al) + d.q[1] * ca.sumsqr(e_ac) + d.q[2] * ca.sumsqr(e_th)
                 + d.q[3] * ca.sumsqr(E[:, 3]) + d.r[0] * ca.sumsqr(U[:, 0]) + d.r[1] * ca.sumsqr(U[:, 1]))
         J += d.alpha1 * util
     n_agents, n_modes = d.means.shape[:2]

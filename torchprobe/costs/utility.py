@@ -9,4 +9,4 @@ from .base import CostTerm, Evaluation, register_cost_term
 class UtilityTerm(CostTerm):
     def value(self, ev: Evaluation):
         s = ev.scene
-        return utility_cost(ev.states, s.reference, ev.controls, s.q, s.r)
+        return utility_cost(ev.states, s.reference, ev.controls, s.q, s.r, s.cfg.utility.frame)

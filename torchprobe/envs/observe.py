@@ -124,6 +124,23 @@ class HistoryBuffer:
         self._sim_step = step
         return True
 
+    def backfill(self, dt: float) -> None:
+        """Fill the empty entries before each agent's oldest recorded one by running
+        that state backwards at constant velocity, ``dt`` [s] apart: the agent is
+        taken to have driven steadily before it was first seen (true of vehicles a
+        scene spawns at a steady speed; the predictor then starts with a full
+        history instead of a single point)."""
+        for i, v in enumerate(self._slots):
+            if v is None or not self._mask[i].any():
+                continue
+            first = int(np.argmax(self._mask[i]))
+            x, y, th, sp = self._states[i, first]
+            back = (first - np.arange(first))[:, None] * dt  # (first, 1) seconds before it
+            step = sp * np.array([np.cos(th), np.sin(th)])
+            self._states[i, :first] = [x, y, th, sp]
+            self._states[i, :first, :2] -= back * step
+            self._mask[i, :first] = True
+
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """history (N, H, 4), history_mask (N, H), agent_mask (N,) (copies)."""
         occupied = np.array([s is not None for s in self._slots], dtype=bool)

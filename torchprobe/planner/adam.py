@@ -43,6 +43,8 @@ class PlanDiagnostics:
         chosen: (B,) index of the winning initial guess / candidate row.
         constraint_violation: (B,) [m] largest chance-constraint violation (cc_mpc; zeros otherwise).
         history: (iterations, B) best objective so far per scene (min over its rows), per iteration.
+        candidate_scores: (B, C) the selection score of each candidate reference (its best
+            guess's objective + selection cost + feasibility penalty; inf where non-finite).
     """
 
     terms: dict[str, Tensor]
@@ -55,6 +57,7 @@ class PlanDiagnostics:
     chosen: Tensor
     constraint_violation: Tensor
     history: Tensor = field(repr=False)
+    candidate_scores: Optional[Tensor] = field(default=None, repr=False)
 
 
 @dataclass
@@ -150,6 +153,7 @@ class Planner:
                 score = score + candidate_cost.to(score).repeat_interleave(G, dim=1).reshape(-1)
             score = torch.where(torch.isfinite(score), score, torch.full_like(score, math.inf))
             chosen = score.view(B, C * G).argmin(dim=1)
+            cand_scores = score.view(B, C, G).amin(dim=2)
             pick = torch.arange(B, device=device) * (C * G) + chosen
 
             controls = best_u[pick]
@@ -172,7 +176,8 @@ class Planner:
 
         return PlanResult(controls=controls, states=states, diagnostics=PlanDiagnostics(
             terms=terms, total=total, info_per_agent=info, risk=risk, iterations=iters[pick],
-            converged=converged[pick], fell_back=bad, chosen=chosen, constraint_violation=violation, history=hist))
+            converged=converged[pick], fell_back=bad, chosen=chosen, constraint_violation=violation, history=hist,
+            candidate_scores=cand_scores))
 
     # ------------------------------------------------------------------ solver
 

@@ -50,21 +50,25 @@ class SpeedModesConfig(PredictorConfig):
     ``len(accelerations)``):
 
         accelerations: [m/s²] one constant acceleration per mode, ascending:
-            yield, hold, close up. -2.5 / +1.5: the middle of the reward drivers'
-            braking and accelerating candidates, and of people's comfortable range.
+            yield, hold, close up. ±1.5: a defensive reward driver yields to a car
+            that noses in at about -1 to -1.5 m/s² (measured in A.1); a yield mode
+            of -2.5 explained that worse than holding speed did, so the belief
+            read a yielding driver as aggressive.
         prior: prior mode probabilities (renormalised), each > 0.
         floor: lower bound on every mode's probability, in [0, 1/K).
         speed_sigma: [m/s] std of the observed speed around a mode's one-step
-            prediction: 0.15 m/s is 1.5 m/s² of unmodelled acceleration over one
-            step, about half the distance between neighbouring modes' speeds.
+            prediction: 0.05 m/s, a third of the 0.15 m/s between neighbouring
+            modes' one-step speeds, so one step of yielding or holding tells the
+            modes apart by about 1-4 nats (at 0.15, by 0.2: the belief needed
+            seconds to move, measured in A.1).
         max_speed: [m/s] speed cap of the accelerating mode.
     """
 
     num_modes: int = 3
-    accelerations: tuple[float, ...] = (-2.5, 0.0, 1.5)
+    accelerations: tuple[float, ...] = (-1.5, 0.0, 1.5)
     prior: tuple[float, ...] = (0.25, 0.5, 0.25)
     floor: float = 0.02
-    speed_sigma: float = 0.15
+    speed_sigma: float = 0.05
     max_speed: float = 40.0
 
     def check(self, path: str) -> None:

@@ -152,6 +152,8 @@ class ClosedLoop:
             one); default ``Planner(planner_cfg)``.
         record: keep the trajectories in each result.
         render: with ``record``, keep an ``rgb_array`` frame per step (for videos).
+        prefill_history: start each agent's history with its initial state run
+            backwards at constant velocity (:meth:`HistoryBuffer.backfill`).
         settle_time: [s] end an episode this long after the ego first is wholly in
             the target lane (None: run to the time limit); counts as truncated.
         mode_probs: which mode probabilities the planner weighs the modes by:
@@ -167,7 +169,7 @@ class ClosedLoop:
                  reference_cfg: Optional[ReferenceConfig] = None, env_overrides: Optional[dict] = None,
                  history_length: int = 10, dtype=torch.float32, device="cpu", planner: Any = None,
                  record: bool = True, render: bool = False, mode_probs: str = "auto",
-                 settle_time: Optional[float] = None):
+                 settle_time: Optional[float] = None, prefill_history: bool = False):
         self.scenes = [scenes] if isinstance(scenes, str) else list(scenes)
         self.planner = planner if planner is not None else Planner(planner_cfg or PlannerConfig())
         self.cfg: PlannerConfig = getattr(self.planner, "cfg", planner_cfg or PlannerConfig())
@@ -186,6 +188,7 @@ class ClosedLoop:
         self.record = record
         self.render = bool(render and record)
         self.settle_time = settle_time
+        self.prefill_history = bool(prefill_history)
         if mode_probs not in ("auto", "belief", "predictor"):
             raise ValueError(f"mode_probs: expected 'auto', 'belief' or 'predictor', got {mode_probs!r}")
         self._belief_probs = mode_probs == "belief" or (mode_probs == "auto" and self.cfg.name != "cc_mpc")
@@ -232,6 +235,9 @@ class ClosedLoop:
                 agent_phi=np.array(info["agent_phi"]), agent_defensive=np.array(info["agent_defensive"]),
                 route=route)
             self._record_info(ep, info, N)
+            if self.prefill_history:
+                ep.history.record_env(u)
+                ep.history.backfill(self.objective.dt)
             if self.render:
                 ep.extra["frames"].append(np.asarray(env.render(), dtype=np.uint8))
             self.episodes.append(ep)
@@ -514,15 +520,15 @@ def run_episodes(scene: str | Sequence[str], planner_cfg: PlannerConfig, predict
     if len(scenes) != len(seeds):
         raise ValueError(f"scene: expected one scene or {len(seeds)} (one per seed), got {len(scenes)}")
     step = batch_size or max(len(seeds), 1)
-    history_length, settle_time = 10, None
+    history_length, settle_time, prefill = 10, None, False
     if loop is not None:
         predictor, belief_cfg, reference_cfg = loop.predictor, loop.belief, loop.reference
         mode_probs, history_length = loop.mode_probs, loop.history_length
-        settle_time = loop.settle_time
+        settle_time, prefill = loop.settle_time, loop.prefill_history
     out: list[EpisodeResult] = []
     for k in range(0, len(seeds), step):
         runner = ClosedLoop(scenes[k:k + step], planner_cfg, predictor, belief_cfg, reference_cfg, env_overrides,
                             history_length=history_length, dtype=dtype, device=device, record=record, render=render,
-                            mode_probs=mode_probs, settle_time=settle_time)
+                            mode_probs=mode_probs, settle_time=settle_time, prefill_history=prefill)
         out.extend(runner.run(seeds[k:k + step], max_steps))
     return out

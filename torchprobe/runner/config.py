@@ -25,6 +25,13 @@ class LoopConfig:
         :class:`torchprobe.runner.closed_loop.ClosedLoop`): auto / belief / predictor.
     belief: the particle belief's prior and filter.
     reference: the ego's reference and its gap candidates.
+    prefill_history: at the start of an episode, fill each agent's history by
+        running its first observed state backwards at constant velocity (the
+        scenes spawn agents at a steady speed; see ``HistoryBuffer.backfill``).
+        Without it the first plans see one observed point per agent, the
+        predictor's wide fallback, and brake for everyone (measured in A.1: the
+        first plan's safety cost is 70x the second's, and the ego drops back
+        behind the trailing car before it has seen anyone react).
     settle_time: [s] an episode ends this long after the ego is wholly inside the
         target lane (None: at the scene's time limit). The paper's metrics are
         decided by then (time to merge and the gaps at the merge; speed and jerks
@@ -38,6 +45,7 @@ class LoopConfig:
     belief: BeliefConfig = field(default_factory=BeliefConfig)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     settle_time: Optional[float] = 2.0
+    prefill_history: bool = True
 
     def check(self, path: str) -> None:
         if not self.predictor.strip():
