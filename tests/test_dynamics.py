@@ -137,6 +137,22 @@ def test_rollout_gradient_zero_while_stopped():
     assert torch.all(g[1:] == 0)
 
 
+def test_standstill_gradient_is_the_right_derivative():
+    """Stopped with zero acceleration, the gradient is the one-sided (push forward)
+    derivative, not 0: a planner at a standstill can find its way to drive off."""
+    state0 = torch.tensor([[0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    controls = torch.zeros(1, 8, 2, dtype=torch.float64, requires_grad=True)
+    rollout(state0, controls)[0, -1, 0].backward()
+    g = controls.grad[0, :, 0]
+    eps = 1e-7
+    for k in range(8):
+        bumped = controls.detach().clone()
+        bumped[0, k, 0] += eps
+        fd = (rollout(state0, bumped)[0, -1, 0] - rollout(state0, controls.detach())[0, -1, 0]) / eps
+        assert float(g[k]) == pytest.approx(float(fd), rel=1e-5, abs=1e-12)
+    assert (g[:-1] > 0).all()  # every acceleration but the last moves the car by the end
+
+
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_negative_initial_speed(dtype):
     """The simulator's ego may report a small negative speed (highway-env reverses);

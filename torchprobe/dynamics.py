@@ -23,7 +23,14 @@ def _reflected_cumsum(v0: Tensor, dv: Tensor) -> Tensor:
     v0: (...,), dv: (..., T) -> (..., T+1)
     """
     s = v0[..., None] + torch.cumsum(dv, dim=-1)  # S_1 .. S_T
-    low = torch.cummin(s, dim=-1).values.clamp(max=0.0)
+    m = torch.cummin(s, dim=-1).values
+    # min(0, m) with the tie m = 0 sent to the constant branch: at a standstill with
+    # zero acceleration (S = 0 throughout) clamp() would pass the gradient through
+    # m and cancel it (v = S - S = 0 for any small push), so a planner that had
+    # stopped could never find the gradient to drive off again (measured: the ego
+    # waited at the intersection until time ran out). The right derivative instead:
+    # pushing the acceleration up moves the car.
+    low = torch.where(m < 0, m, torch.zeros_like(m))
     return torch.cat([v0[..., None], s - low], dim=-1)
 
 

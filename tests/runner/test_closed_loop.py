@@ -182,9 +182,13 @@ def test_gap_candidates():
     agents = torch.tensor([[[50.0, 4.0, 0.0, 6.0], [64.0, 4.0, 0.0, 6.0], [0.0, 0.0, 0.0, 0.0]]],
                           dtype=torch.float64)
     mask = torch.tensor([[True, True, False]])
-    rc = ReferenceConfig()
+    rc = ReferenceConfig(ahead_of_leader=True)
     ref, valid = gap_references(state0, agents, mask, 25, 0.1, 4.0, rc, 6.0, origin_y=0.0)
     assert ref.shape == (1, 4, 26, 4) and valid.tolist() == [[True, True, True, False]]
+    # by default the slot ahead of the leader is not offered: that candidate repeats candidate 0
+    dflt, dvalid = gap_references(state0, agents, mask, 25, 0.1, 4.0, ReferenceConfig(), 6.0, origin_y=0.0)
+    assert dvalid.tolist() == [[True, True, False, False]] and torch.equal(dflt[0, 2], dflt[0, 0])
+    assert torch.equal(dflt[0, :2], ref[0, :2])
     assert torch.allclose(ref[0, :, 0, :2], state0[0, :2].expand(4, 2))  # every candidate starts at the ego
     assert torch.equal(ref[0, 3], ref[0, 0])  # an invalid candidate repeats candidate 0
     plain = lane_reference(state0, 25, 0.1, 6.0, 4.0)

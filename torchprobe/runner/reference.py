@@ -13,6 +13,7 @@ planner (``reference (B, C, T+1, 4)``), which keeps the best:
     candidate 0      behind the last (trailing) vehicle: slot ``slot_spacing`` behind it
     candidate j      between the j-th and (j+1)-th vehicle from the back: their midpoint
     candidate n      ahead of the leading vehicle: slot ``slot_spacing`` ahead of it
+                     (only with ``ahead_of_leader``; else a copy of candidate 0)
 
 (n real vehicles in the target lane, sorted by x; C = N + 1 for N agent slots,
 candidates beyond n + 1 are copies of candidate 0, so that padding changes
@@ -70,6 +71,13 @@ class ReferenceConfig:
     commit_time: float = 4.0
     # lateral goal of a misaligned candidate: the lane the ego came from, or where it is now
     hold: Literal["origin", "current"] = "origin"
+    # offer the slot ahead of the leading vehicle (candidate n). Off by default: it
+    # lies 30 m or more ahead of an ego that starts among the vehicles, far beyond
+    # the horizon, and the information gained while driving past everyone made the
+    # probing planner chase it until time ran out (measured: all 18 of its 200
+    # failures in the Monte Carlo lane change, at 7.5-8.3 m/s; no episode of any
+    # planner merged there). Off, that candidate repeats candidate 0.
+    ahead_of_leader: bool = False
     slot_spacing: float = 10.0  # [m] centre distance of the slots behind the last / ahead of the first vehicle
     max_speed: float = 15.0  # [m/s] candidate reference speeds are clipped to [0, max_speed]
     lane_tolerance: float = 2.0  # [m] a vehicle counts as in the target lane within this of its centre
@@ -183,7 +191,7 @@ def gap_slots(agents: Tensor, agent_mask: Tensor, lane_y: Tensor | float, horizo
     is_between = (j[None] >= 1) & (j[None] < n[:, None])
     is_ahead = j[None] == n[:, None]
     slots = torch.where(is_ahead[..., None] & (n[:, None, None] > 0), ahead[:, None], slots)
-    valid = valid | (is_between & (n[:, None] > 1)) | (is_ahead & (n[:, None] > 0))
+    valid = valid | (is_between & (n[:, None] > 1)) | (is_ahead & (n[:, None] > 0) & cfg.ahead_of_leader)
     return slots, valid
 
 
