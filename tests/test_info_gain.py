@@ -278,7 +278,8 @@ def test_cutoff_fires_with_default_per_mode_scale():
     step = np.linalg.norm(np.diff(m, axis=-2), axis=-1) / 0.1
     sp = np.concatenate([step[:, :1], step], -1)
     f_speed = -np.abs(sp - 8.0).sum(-1)
-    f_dist = (10.0 * np.tanh(np.linalg.norm(m - ego_pos.numpy()[None], axis=-1) / 10.0)).sum(-1)
+    cap = cfg.behaviour.distance_cap
+    f_dist = (cap * np.tanh(np.linalg.norm(m - ego_pos.numpy()[None], axis=-1) / cap)).sum(-1)
     f_lane = -np.sqrt(((m - m[0][None]) ** 2).sum(-1) + 1e-12).sum(-1)
     feats = np.stack([f_speed, f_dist, f_lane], -1)
     kl = _np_kl_per_mode(belief.particles[0, 0].numpy(), belief.log_weights[0, 0].numpy(), feats,
@@ -329,11 +330,12 @@ def test_expected_variant_sums_modes(rng):
     info = out.evaluation.diagnostics["info_per_agent"][0, 0].item()
     # independent: mutual information between mode and φ from the same features
     _, _, pred, belief, _, _ = scene
+    cap = cfg.behaviour.distance_cap
     ll = np.asarray(torch.log_softmax(
         prepare_scene(scene[0], scene[1], scene[2], cfg, scene[3], scene[4]).static_logits.transpose(-1, -2)
         + cfg.behaviour.rationality * belief.particles[..., 1:2]
-        * torch.tensor(10.0 * np.tanh(np.linalg.norm(pred.means[0, 0].numpy() - pred.means[0, 0, 0].numpy()[None],
-                                                    axis=-1) / 10.0).sum(-1)), -1)[0, 0])
+        * torch.tensor(cap * np.tanh(np.linalg.norm(pred.means[0, 0].numpy() - pred.means[0, 0, 0].numpy()[None],
+                                                   axis=-1) / cap).sum(-1)), -1)[0, 0])
     w = np.exp(belief.log_weights[0, 0].numpy())
     Z = (w[:, None] * np.exp(ll)).sum(0)
     mi = -(Z * np.log(Z)).sum() + (w[:, None] * np.exp(ll) * ll).sum()

@@ -68,7 +68,10 @@ def test_mode_ahead_keeps_barrier_distance():
 
 
 def test_probing_gains_more_information_than_no_probing():
-    s = lane_scene([(0.0, 4.0, 8.0)], KEEP_YIELD, ref_lane=4.0)
+    # the agent alongside in the next lane, the ego's reference in its own lane: merging
+    # towards the agent would reveal it (with the reference in the agent's lane both plans
+    # move over and gain the same, saturated information, 1.094 nats)
+    s = lane_scene([(0.0, 4.0, 8.0)], KEEP_YIELD, ref_lane=0.0)
     probing = PlannerConfig(name="probing", iterations=60)
     r_p = plan(probing, s)
     r_n = plan(dataclasses.replace(probing, name="no_probing"), s)

@@ -142,7 +142,9 @@ class ObjectiveConfig:
     # information weight; 0 disables probing. Table I's 0.1 is on the paper's
     # scale; here information (nats, O(1)) competes with a utility in m² summed
     # over 25 steps, and 0.1 changes no plan measurably; at 100 the probing plan
-    # gains clearly more information than the no-probing one (tests/test_planner.py).
+    # gains clearly more information than the no-probing one (tests/test_planner.py)
+    # and, in closed loop, noses into the gap beside it (A.1 merges in front of the
+    # defensive driver at 50 and 100; at 30 it drops back as no probing does).
     alpha3: float = 100.0
     dt: float = 0.1  # [s] step
     horizon: int = 25  # T steps (2.5 s, Table I)
