@@ -6,7 +6,9 @@ scene: intersection_mc
 episodes: 200
 first_seed: 0
 planners: [cc_mpc, no_probing, probing]
-loop: {}                 # predictor (glk_speed), belief, reference: torchprobe/runner/config.py
+loop:                    # predictor (glk_speed), belief, reference: torchprobe/runner/config.py
+  reference:
+    progress_weight: 2     # [cost/m] standing still at the "stop" candidate is otherwise free: the ego waited to the time limit
 max_steps: null          # the scene's own duration
 batch_size: 25
 workers: 0
@@ -16,3 +18,5 @@ planner:                 # the tuned defaults (configs/planner_*.yaml), with two
   guesses: [warm, coast] # the warm start does most of the work in closed loop (same outcomes, half the rows)
   objective:             # the route runs along -y: track along / across it, not in world x / y
     utility: {frame: reference}
+    alpha2: 20           # safety x2 with the progress price below (seeds 0-23, probing: 14 of 24 across,
+                         # 2 collisions, 8 timeouts; without both 6 / 2 / 16)

@@ -7,3 +7,8 @@ planner:
   guesses: [warm, coast]
   objective:             # the route runs along -y: track along / across it, not in world x / y
     utility: {frame: reference}
+    alpha2: 20           # safety x2 with the progress price below (seeds 0-23, probing: 14 of 24 across,
+                         # 2 collisions, 8 timeouts; without both 6 / 2 / 16)
+loop:
+  reference:
+    progress_weight: 2     # [cost/m] standing still at the "stop" candidate is otherwise free: the ego waited to the time limit
