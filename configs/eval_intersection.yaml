@@ -9,6 +9,7 @@ planners: [cc_mpc, no_probing, probing]
 loop:                    # predictor (glk_speed), belief, reference: torchprobe/runner/config.py
   reference:
     progress_weight: 2     # [cost/m] standing still at the "stop" candidate is otherwise free: the ego waited to the time limit
+    switch_cost: 0         # the go / slow / stop choice was measured without the lane change's hysteresis
 max_steps: null          # the scene's own duration
 batch_size: 25
 workers: 0

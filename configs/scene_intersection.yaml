@@ -12,3 +12,4 @@ planner:
 loop:
   reference:
     progress_weight: 2     # [cost/m] standing still at the "stop" candidate is otherwise free: the ego waited to the time limit
+    switch_cost: 0         # the go / slow / stop choice was measured without the lane change's hysteresis

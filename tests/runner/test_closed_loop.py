@@ -127,8 +127,9 @@ class FlakyPlanner:
         self.cfg = cfg
         self.calls = 0
 
-    def plan(self, ego, reference, prediction, belief=None, agents=None, warm_start=None):
-        res = self.inner.plan(ego, reference, prediction, belief, agents, warm_start=warm_start)
+    def plan(self, ego, reference, prediction, belief=None, agents=None, warm_start=None, candidate_cost=None):
+        res = self.inner.plan(ego, reference, prediction, belief, agents, warm_start=warm_start,
+                              candidate_cost=candidate_cost)
         k, self.calls = self.calls, self.calls + 1
         d = res.diagnostics
         if k % 3 == 0:

@@ -17,3 +17,8 @@ def test_candidate_costs_by_hand():
     assert torch.allclose(cost, torch.tensor([[5.0, 2.0 * 3.0 + 5.0, 0.0]], dtype=torch.float64))
     first = candidate_costs(ref, torch.tensor([6.0], dtype=torch.float64), None, cfg)
     assert torch.allclose(first, torch.tensor([[0.0, 6.0, 0.0]], dtype=torch.float64))
+    # switching priced only where ``switching`` holds (the runner: past commit_time)
+    two = torch.cat([ref, ref])
+    masked = candidate_costs(two, torch.tensor([6.0, 6.0], dtype=torch.float64), torch.tensor([2, 2]), cfg,
+                             switching=torch.tensor([True, False]))
+    assert torch.allclose(masked[0], cost[0]) and torch.allclose(masked[1], first[0])

@@ -360,7 +360,9 @@ class ClosedLoop:
                 self._belief, mixture, agents_ref, self._intended_path(obs.ego, T, dt), oc))
         cand_cost = None
         if reference.dim() == 4 and (rc.progress_weight > 0 or rc.switch_cost > 0):
-            cand_cost = candidate_costs(reference, speed * (T * dt), self._chosen, rc)
+            # switching is priced only once the episode is past commit_time: before
+            # that the ego is still probing and may change its mind freely
+            cand_cost = candidate_costs(reference, speed * (T * dt), self._chosen, rc, switching=~committed)
         extra = {} if cand_cost is None else {"candidate_cost": cand_cost}
         result: PlanResult = self.planner.plan(ego, reference, mixture, self._belief, agents_ref,
                                                warm_start=self._warm, **extra)

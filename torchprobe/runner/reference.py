@@ -87,7 +87,14 @@ class ReferenceConfig:
     # behind (slow down, nobody behind it) always looks safest; and without a price
     # on switching, the choice flips with every small change of the costs.
     progress_weight: float = 0.0  # [cost / m] per metre the candidate ends behind the plain reference
-    switch_cost: float = 0.0  # [cost] for choosing another candidate than at the last step
+    # [cost] for choosing another candidate than at the last step, from commit_time
+    # on (before it the ego is probing and changes its mind freely). 50: in the
+    # Monte Carlo lane change the probing ego flip-flopped between the gap ahead and
+    # the one behind until time ran out (seed 82: 4 s towards one, then braking for
+    # the other); at 50, 8 of its 10 such failures merge, and 40 other seeds are
+    # unchanged. Priced from the start instead, it locked in the first step's
+    # choice (A.1 dropped behind the defensive driver).
+    switch_cost: float = 50.0
     # intersection scenes: one candidate per target speed, as fractions of the route speed
     # (go through / slow down / stop: cross before or after the others, see runner/route.py)
     route_speeds: tuple[float, ...] = (1.0, 0.5, 0.0)
@@ -259,7 +266,7 @@ def build_reference(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon:
 
 
 def candidate_costs(reference: Tensor, plain_distance: Tensor, previous: Optional[Tensor],
-                    cfg: ReferenceConfig) -> Tensor:
+                    cfg: ReferenceConfig, switching: Optional[Tensor] = None) -> Tensor:
     """Selection cost per candidate (B, C): ``progress_weight`` per metre that the
     candidate's reference falls short, over the horizon, of ``plain_distance (B,)``
     (what the plain reference at the desired speed covers), plus ``switch_cost``
@@ -276,5 +283,7 @@ def candidate_costs(reference: Tensor, plain_distance: Tensor, previous: Optiona
     if previous is not None and cfg.switch_cost > 0:
         C = reference.shape[1]
         other = torch.arange(C, device=reference.device)[None] != previous.to(reference.device)[:, None]
+        if switching is not None:  # (B,) bool: rows where switching is priced
+            other = other & switching.to(reference.device)[:, None]
         cost = cost + cfg.switch_cost * other.to(cost.dtype)
     return cost
