@@ -25,14 +25,15 @@ def main() -> None:
     out = Path(ap.parse_args().out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = PlannerConfig(name="probing", guesses=("warm", "coast"))
-    results = run_episodes(SCENES, cfg, seeds=[0] * len(SCENES), max_steps=150, loop=LoopConfig(), record=True)
+    # one batch, rendered (an episode's result does not depend on its batch), for A.1's GIF
+    results = run_episodes(SCENES, cfg, seeds=[0] * len(SCENES), max_steps=150, loop=LoopConfig(), record=True,
+                           render=True)
     by = dict(zip(SCENES, results))
     for scene, r in by.items():
         figures.save(figures.trajectory_plot(r), out / f"trajectory_{scene.replace('.', '')}.png")
         print(scene, "merged ahead of", r.merged_ahead_of, "behind", r.merged_behind, "at", r.time_to_merge, "s")
     figures.save(figures.phi2_figure([by["A.1"], by["A.2"], by["B.2"]]), out / "phi2_scenes.png")
-    a1 = run_episodes("A.1", cfg, seeds=[0], max_steps=150, loop=LoopConfig(), record=True, render=True)[0]
-    write_gif(a1.trajectory["frames"], out / "A1_probing.gif", fps=10.0)
+    write_gif(by["A.1"].trajectory["frames"], out / "A1_probing.gif", fps=10.0)
 
 
 if __name__ == "__main__":

@@ -345,8 +345,9 @@ class ClosedLoop:
         agents_ref = agent_reference(obs, v_bar, T, dt)
         current = torch.where(obs.agent_mask[..., None], obs.current, torch.zeros_like(obs.current))
         rc = self.reference_cfg
-        committed = torch.tensor([ep.steps * dt < rc.commit_time for ep in eps], device=self.device)
-        align = torch.where(committed, torch.tensor(math.inf, **kw), torch.tensor(rc.align_distance, **kw))
+        # before commit_time the ego probes: every gap candidate noses in, switching is free
+        probing = torch.tensor([ep.steps * dt < rc.commit_time for ep in eps], device=self.device)
+        align = torch.where(probing, torch.tensor(math.inf, **kw), torch.tensor(rc.align_distance, **kw))
         if self._routes is not None:
             reference = route_reference(obs.ego, self._routes, T, dt, speed, rc.route_speeds, rc.route_accel)
         else:
@@ -360,9 +361,7 @@ class ClosedLoop:
                 self._belief, mixture, agents_ref, self._intended_path(obs.ego, T, dt), oc))
         cand_cost = None
         if reference.dim() == 4 and (rc.progress_weight > 0 or rc.switch_cost > 0):
-            # switching is priced only once the episode is past commit_time: before
-            # that the ego is still probing and may change its mind freely
-            cand_cost = candidate_costs(reference, speed * (T * dt), self._chosen, rc, switching=~committed)
+            cand_cost = candidate_costs(reference, speed * (T * dt), self._chosen, rc, switching=~probing)
         extra = {} if cand_cost is None else {"candidate_cost": cand_cost}
         result: PlanResult = self.planner.plan(ego, reference, mixture, self._belief, agents_ref,
                                                warm_start=self._warm, **extra)
