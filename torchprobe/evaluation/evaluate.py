@@ -232,7 +232,14 @@ class PoolBackend:
             with contextlib.suppress(Exception):
                 p.terminate()
         self._pool.shutdown(wait=False, cancel_futures=True)
-        for p in procs:
+        # a worker the pool started after the first look (it starts them as chunks
+        # are queued) would otherwise linger until it has imported torch and seen
+        # the shutdown (found: the SIGINT test saw one still alive, now and then)
+        late = [p for p in (getattr(self._pool, "_processes", None) or {}).values() if p not in procs]
+        for p in late:
+            with contextlib.suppress(Exception):
+                p.terminate()
+        for p in procs + late:
             with contextlib.suppress(Exception):
                 p.join(timeout=5)
 
