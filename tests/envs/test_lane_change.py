@@ -19,7 +19,7 @@ from torchprobe.config import ConfigError
 from torchprobe.envs import LANE_CHANGE_ID, LANE_CHANGE_SCENE_IDS, make_env, register_envs
 from torchprobe.envs.lane_change import SCENES, LaneChangeConfig, LaneChangeEnv, lane_change_scene
 from torchprobe.envs.observe import HistoryBuffer, observe, stack_observations
-from torchprobe.envs.reward_driver import PHI_AGGRESSIVE, PHI_DEFENSIVE
+from torchprobe.envs.reward_driver import PHI_AGGRESSIVE, PHI_DEFENSIVE, DriverConfig
 
 ONE_AGENT = dict(num_agents=1, agent_x=(50.0,), agent_speed=(6.0,))
 
@@ -88,6 +88,14 @@ def test_config_validation():
         LaneChangeConfig(num_agents=2)
     with pytest.raises(ConfigError, match="unknown"):
         lane_change_scene("A.1", agents=2)
+    # a nested mapping is strict too, built from scratch or changing the current value
+    with pytest.raises(ConfigError, match=r"driver: unknown field\(s\) \['horizn'\]"):
+        LaneChangeConfig.from_dict({"driver": {"horizn": 2.0}})
+    with pytest.raises(ConfigError, match=r"switch: unknown field\(s\) \['t'\]"):
+        lane_change_scene("B.2", switch={"t": 3})
+    cfg = lane_change_scene("B.2", switch={"step": 30}, driver={"min_gap": 1.5})
+    assert cfg.switch.step == 30 and cfg.switch.agent == 0 and cfg.driver.min_gap == 1.5
+    assert cfg.driver.horizon == DriverConfig().horizon
     with pytest.raises(ConfigError, match="scene"):
         LaneChangeEnv(config={"simulation_frequency": 15})
     with pytest.raises(KeyError):

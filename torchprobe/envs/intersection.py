@@ -59,10 +59,9 @@ class attributes are saved and restored around the scene construction anyway.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Iterator, Mapping, Optional
+from typing import Any, ClassVar, Iterator, Optional
 
 import numpy as np
 from gymnasium import spaces
@@ -79,6 +78,7 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from ..config import ConfigError
 from .observe import vehicle_state
+from .scene_config import SceneConfigMixin
 from .scene_env import SceneEnv
 from .lane_change import EgoVehicle
 
@@ -189,8 +189,14 @@ class IntersectionRandomization:
 
 
 @dataclass(frozen=True)
-class IntersectionConfig:
-    """One intersection scene. s is along the approach lane: 0 at its outer end, 100 at the box."""
+class IntersectionConfig(SceneConfigMixin):
+    """One intersection scene. s is along the approach lane: 0 at its outer end, 100 at the box.
+
+    ``from_dict`` / ``replace`` take a nested mapping for ``randomization``
+    (:class:`SceneConfigMixin`).
+    """
+
+    _nested: ClassVar[dict[str, type]] = {"randomization": IntersectionRandomization}
 
     num_agents: int = 7  # N, other vehicles placed at reset (none spawned later)
     agent_approach: tuple[str, ...] = ("west", "west", "east", "east", "north", "north", "south")  # approach of each agent
@@ -248,17 +254,7 @@ class IntersectionConfig:
             object.__setattr__(self, name, value)
         if self.ego_turn not in TURNS:
             raise ConfigError(f"ego_turn: expected one of {sorted(TURNS)}, got {self.ego_turn!r}")
-        for name in ("simulation_frequency", "policy_frequency"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v <= 0:
-                raise ConfigError(f"{name}: expected a positive integer [Hz], got {v!r}")
-        if self.simulation_frequency % self.policy_frequency:
-            raise ConfigError(f"simulation_frequency: {self.simulation_frequency} Hz is not a multiple of "
-                              f"policy_frequency {self.policy_frequency} Hz (env.time would drift from the simulation)")
-        steps = self.duration * self.policy_frequency
-        if not self.duration > 0 or abs(steps - round(steps)) > 1e-6:
-            raise ConfigError(f"duration: {self.duration} s is not a positive whole number of "
-                              f"{1 / self.policy_frequency} s control steps")
+        self._check_timing()
         if self.regulation not in REGULATIONS:
             raise ConfigError(f"regulation: expected one of {REGULATIONS}, got {self.regulation!r}")
         f = self.regulation_frequency
@@ -302,53 +298,6 @@ class IntersectionConfig:
                 if aa == ab and abs(sa - sb) - ja - jb < min_gap:
                     raise ConfigError(f"{nb}: {sb} m is less than {min_gap} m (+ jitter) from {na} = {sa} m "
                                       f"on the {aa} approach")
-
-    @property
-    def duration_steps(self) -> int:
-        """Episode length in control steps."""
-        return int(round(self.duration * self.policy_frequency))
-
-    @property
-    def substeps(self) -> int:
-        """Simulator sub-steps per control step."""
-        return self.simulation_frequency // self.policy_frequency
-
-    @property
-    def dt(self) -> float:
-        """Control step [s]."""
-        return 1.0 / self.policy_frequency
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "IntersectionConfig":
-        """Build from plain values (a nested dict for ``randomization``)."""
-        d = dict(d)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ConfigError(f"IntersectionConfig: unknown field(s) {unknown}")
-        r = d.get("randomization")
-        if isinstance(r, Mapping):
-            known_r = {f.name for f in dataclasses.fields(IntersectionRandomization)}
-            unknown = sorted(set(r) - known_r)
-            if unknown:
-                raise ConfigError(f"randomization: unknown field(s) {unknown}")
-            d["randomization"] = IntersectionRandomization(**r)
-        return cls(**d)
-
-    def replace(self, **overrides) -> "IntersectionConfig":
-        """A copy with some fields changed. A dict for ``randomization`` changes only the
-        fields it names of the current value (or of the defaults where it is None)."""
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        for name, value in overrides.items():
-            if name == "randomization" and isinstance(value, Mapping):
-                current = values["randomization"] or IntersectionRandomization()
-                known = {f.name for f in dataclasses.fields(current)}
-                unknown = sorted(set(value) - known)
-                if unknown:
-                    raise ConfigError(f"randomization: unknown field(s) {unknown}")
-                value = dataclasses.replace(current, **value)
-            values[name] = value
-        return IntersectionConfig.from_dict(values)
 
 
 #: The fixed scene (the module docstring's layout).

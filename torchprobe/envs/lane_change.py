@@ -35,9 +35,8 @@ terminates on an ego crash and is truncated after ``duration`` seconds
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Optional
+from typing import Any, ClassVar, Optional
 
 import numpy as np
 from gymnasium import spaces
@@ -50,6 +49,7 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from ..config import ConfigError
 from .observe import vehicle_state
+from .scene_config import SceneConfigMixin
 from .scene_env import SceneEnv
 from .reward_driver import PHI_AGGRESSIVE, PHI_DEFENSIVE, DriverConfig, RewardDriver
 
@@ -112,8 +112,15 @@ class Randomization:
 
 
 @dataclass(frozen=True)
-class LaneChangeConfig:
-    """One lane-change scene. Agents are listed trailing first; x is along the road."""
+class LaneChangeConfig(SceneConfigMixin):
+    """One lane-change scene. Agents are listed trailing first; x is along the road.
+
+    ``from_dict`` / ``replace`` take nested mappings for ``switch``,
+    ``randomization`` and ``driver`` (:class:`SceneConfigMixin`).
+    """
+
+    _nested: ClassVar[dict[str, type]] = {"switch": BehaviourSwitch, "randomization": Randomization,
+                                          "driver": DriverConfig}
 
     num_agents: int = 3  # N, agents in the target lane
     agent_x: tuple[float, ...] = (50.0, 64.0, 78.0)  # [m] initial centre x of each agent
@@ -161,17 +168,7 @@ class LaneChangeConfig:
                 raise ConfigError(f"{name}: expected a lane in 0..{NUM_LANES - 1}, got {getattr(self, name)!r}")
         if abs(self.ego_lane - self.target_lane) != 1:
             raise ConfigError(f"target_lane: must be next to ego_lane {self.ego_lane}, got {self.target_lane}")
-        for name in ("simulation_frequency", "policy_frequency"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or v <= 0:
-                raise ConfigError(f"{name}: expected a positive integer [Hz], got {v!r}")
-        if self.simulation_frequency % self.policy_frequency:
-            raise ConfigError(f"simulation_frequency: {self.simulation_frequency} Hz is not a multiple of "
-                              f"policy_frequency {self.policy_frequency} Hz (env.time would drift from the simulation)")
-        steps = self.duration * self.policy_frequency
-        if self.duration <= 0 or abs(steps - round(steps)) > 1e-6:
-            raise ConfigError(f"duration: {self.duration} s is not a positive whole number of "
-                              f"{1 / self.policy_frequency} s control steps")
+        self._check_timing()
         if self.switch is not None and self.switch.agent >= n:
             raise ConfigError(f"switch.agent: {self.switch.agent} but there are {n} agents")
         if self.v_bar < 0 or self.ego_speed < 0 or any(v < 0 for v in self.agent_speed):
@@ -181,50 +178,6 @@ class LaneChangeConfig:
             raise ConfigError(f"ego_speed: {self.ego_speed} m/s outside ego_speed_range {self.ego_speed_range}")
         if self.road_length <= max((self.ego_x,) + self.agent_x, default=0.0):
             raise ConfigError(f"road_length: {self.road_length} m does not reach past the spawns")
-
-    @property
-    def duration_steps(self) -> int:
-        """Episode length in control steps."""
-        return int(round(self.duration * self.policy_frequency))
-
-    @property
-    def substeps(self) -> int:
-        """Simulator sub-steps per control step."""
-        return self.simulation_frequency // self.policy_frequency
-
-    @property
-    def dt(self) -> float:
-        """Control step [s]."""
-        return 1.0 / self.policy_frequency
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "LaneChangeConfig":
-        """Build from plain values (nested dicts for ``switch``, ``randomization``, ``driver``)."""
-        d = dict(d)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ConfigError(f"LaneChangeConfig: unknown field(s) {unknown}")
-        for name, sub in (("switch", BehaviourSwitch), ("randomization", Randomization), ("driver", DriverConfig)):
-            if isinstance(d.get(name), Mapping):
-                d[name] = sub(**d[name])
-        return cls(**d)
-
-    def replace(self, **overrides) -> "LaneChangeConfig":
-        """A copy with some fields changed. A dict for ``switch``, ``randomization``
-        or ``driver`` changes only the fields it names of the current value (or
-        builds one from it where the current value is None)."""
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        for name, value in overrides.items():
-            current = values.get(name)
-            if isinstance(value, Mapping) and dataclasses.is_dataclass(current):
-                known = {f.name for f in dataclasses.fields(current)}
-                unknown = sorted(set(value) - known)
-                if unknown:
-                    raise ConfigError(f"{name}: unknown field(s) {unknown}")
-                value = dataclasses.replace(current, **value)
-            values[name] = value
-        return LaneChangeConfig.from_dict(values)
 
 
 # --------------------------------------------------------------------------- presets

@@ -1,0 +1,84 @@
+"""What the frozen scene configs (lane change, intersection) share: control-step
+timing, strict building from plain values, and field replacement.
+
+A scene config is a frozen dataclass with ``duration`` [s],
+``simulation_frequency`` and ``policy_frequency`` [Hz], and names its nested
+dataclass fields in ``_nested`` (field name -> class), so that a YAML mapping
+builds them and an override changes only the sub-fields it names.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar, Mapping
+
+import numpy as np
+
+from ..config import ConfigError
+
+
+def _check_fields(name: str, cls: type, values: Mapping[str, Any]) -> None:
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise ConfigError(f"{name}: unknown field(s) {unknown}")
+
+
+class SceneConfigMixin:
+    """Mixed into the scene dataclasses (see the module docstring)."""
+
+    #: nested dataclass fields: name -> class (built from a mapping by from_dict / replace)
+    _nested: ClassVar[dict[str, type]] = {}
+
+    def _check_timing(self) -> None:
+        """Raise unless the frequencies are positive integers, the simulation's a
+        multiple of the control rate, and the duration whole control steps."""
+        for name in ("simulation_frequency", "policy_frequency"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v <= 0:
+                raise ConfigError(f"{name}: expected a positive integer [Hz], got {v!r}")
+        if self.simulation_frequency % self.policy_frequency:
+            raise ConfigError(f"simulation_frequency: {self.simulation_frequency} Hz is not a multiple of "
+                              f"policy_frequency {self.policy_frequency} Hz (env.time would drift from the simulation)")
+        steps = self.duration * self.policy_frequency
+        if not self.duration > 0 or abs(steps - round(steps)) > 1e-6:
+            raise ConfigError(f"duration: {self.duration} s is not a positive whole number of "
+                              f"{1 / self.policy_frequency} s control steps")
+
+    @property
+    def duration_steps(self) -> int:
+        """Episode length in control steps."""
+        return int(round(self.duration * self.policy_frequency))
+
+    @property
+    def substeps(self) -> int:
+        """Simulator sub-steps per control step."""
+        return self.simulation_frequency // self.policy_frequency
+
+    @property
+    def dt(self) -> float:
+        """Control step [s]."""
+        return 1.0 / self.policy_frequency
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]):
+        """Build from plain values, nested mappings for the ``_nested`` fields;
+        an unknown field, at either level, is an error that names it."""
+        d = dict(d)
+        _check_fields(cls.__name__, cls, d)
+        for name, sub in cls._nested.items():
+            if isinstance(d.get(name), Mapping):
+                _check_fields(name, sub, d[name])
+                d[name] = sub(**d[name])
+        return cls(**d)
+
+    def replace(self, **overrides):
+        """A copy with some fields changed. A mapping for a nested field changes
+        only the sub-fields it names of the current value (where that is None,
+        it builds one from the mapping and the sub-config's defaults)."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for name, value in overrides.items():
+            current = values.get(name)
+            if name in self._nested and isinstance(value, Mapping) and current is not None:
+                _check_fields(name, type(current), value)
+                value = dataclasses.replace(current, **value)
+            values[name] = value
+        return type(self).from_dict(values)
