@@ -36,7 +36,8 @@ def ref_features(state, others, mask, cfg, v_bar):
                 side = 1.0 if dl0 >= 0 else -1.0
                 dl = max(side * (dl0 + vlj * tau), 0.0)
                 d = abs(sj + vsj * tau - s) + cfg.lateral_weight * max(dl - cfg.vehicle_width, 0.0)
-                f[1] += cfg.distance_cap * np.tanh(d / cfg.distance_cap)
+                weight = 1.0 if sj >= s0 else cfg.rear_weight  # ahead or behind at the start
+                f[1] += weight * cfg.distance_cap * np.tanh(d / cfg.distance_cap)
         out.append(f)
     return np.array(out)
 
@@ -48,15 +49,17 @@ def pick(phi, ego, others=(), cfg=CFG, v0=V_BAR):
     return float(choose_acceleration(np.array([[0.0, 0.0, v0]]), o, m, np.array([phi]), np.array([V_BAR]), cfg)[0])
 
 
-def test_features_match_loop_reference(rng):
+@pytest.mark.parametrize("rear_weight", [0.0, 0.3, 1.0])
+def test_features_match_loop_reference(rng, rear_weight):
+    cfg = DriverConfig(rear_weight=rear_weight)
     N, J = 3, 4
     state = np.column_stack([rng.uniform(-5, 5, N), rng.uniform(-0.3, 0.3, N), rng.uniform(0, 10, N)])
     others = np.stack([rng.uniform(-20, 20, (N, J)), rng.uniform(-6, 6, (N, J)),
                        rng.uniform(0, 10, (N, J)), rng.uniform(-1.5, 1.5, (N, J))], axis=-1)
     mask = rng.uniform(size=(N, J)) < 0.8
-    feats, _ = driver_features(state, others, mask, CFG, np.full(N, V_BAR))
+    feats, _ = driver_features(state, others, mask, cfg, np.full(N, V_BAR))
     for n in range(N):
-        np.testing.assert_allclose(feats[n], ref_features(state[n], others[n], mask[n], CFG, V_BAR), atol=2e-3)
+        np.testing.assert_allclose(feats[n], ref_features(state[n], others[n], mask[n], cfg, V_BAR), atol=2e-3)
 
 
 def test_batched_equals_one_at_a_time(rng):
@@ -90,6 +93,18 @@ def test_defensive_yields_to_cut_in_aggressive_does_not(ds):
     assert a_agg == 0.0
     assert a_def <= -0.5
     assert a_def < a_agg
+
+
+def test_defensive_yields_to_cut_in_with_a_follower():
+    # scene A.2's middle agent: an aggressive follower 14 m back, a car nosing in
+    # 6.5 m ahead. Counting the follower like the car ahead (rear_weight 1), the
+    # two pulls cancel and it holds its speed (measured before rear_weight
+    # existed); a driver minding what is ahead of it yields.
+    ego = [6.5, -2.5, V_BAR, 1.0]
+    follower = [-14.0, 0.0, V_BAR, 0.0]
+    assert pick(PHI_DEFENSIVE, ego, [follower], cfg=DriverConfig(rear_weight=1.0)) == 0.0
+    assert pick(PHI_DEFENSIVE, ego, [follower]) <= -0.5
+    assert pick(PHI_AGGRESSIVE, ego, [follower]) == 0.0
 
 
 def test_defensive_ignores_a_car_that_stays_in_its_lane():
@@ -136,6 +151,8 @@ def test_config_validation():
         DriverConfig(candidates=(-1.0, 1.0))  # no 0
     with pytest.raises(ValueError):
         DriverConfig(candidates=(1.0, 0.0, -1.0))  # not ascending
+    with pytest.raises(ValueError, match="rear_weight"):
+        DriverConfig(rear_weight=1.5)
 
 
 def test_no_class_level_state():

@@ -60,16 +60,16 @@ def test_b_scenes_merge_safely(outcome):
 
 
 @pytest.mark.xfail(strict=True, reason="not reproduced: the ego merges behind the trailing (aggressive) "
-                   "vehicle in A.2; the defensive middle driver, with a car 14 m behind it, hardly yields to "
-                   "a car nosing in ahead of it, and the ego never tries that gap (README, Scenarios)")
+                   "vehicle in A.2; it never noses in beside the defensive middle vehicle (which now yields "
+                   "when it does): that gap's candidate cuts in beside vehicle 2 and scores worst (README, Scenarios)")
 def test_a2_merges_ahead_of_the_defensive_middle_vehicle(outcome):
     r = outcome["A.2"]
     assert r.merged_ahead_of == 1 and r.phi2_ranking[0] == 1
 
 
 @pytest.mark.xfail(strict=True, reason="not reproduced: in B.2 vehicle 1's φ̂₂ does not drop within 1 s of "
-                   "its switch at 7 s: the ego has merged in front of it by then, and behind a car 10 m ahead "
-                   "both behaviours speed back up alike (README, Scenarios)")
+                   "its switch at 7 s: the ego has merged 10 m in front of it by then, where both behaviours "
+                   "drive alike (5.60 vs 5.25 m/s 1 s later; every φ puts p̂ >= 0.98 on holding; README, Scenarios)")
 def test_b2_belief_detects_the_switch():
     cfg = PlannerConfig(name="probing", guesses=("warm", "coast"))
     r = run_episodes("B.2", cfg, seeds=[0], max_steps=90, loop=LoopConfig(settle_time=None), record=False)[0]

@@ -30,17 +30,28 @@ vehicles (J) and horizon steps (T):
   moves in): the defensive agent reacts to a cut-in, not to mere company.
   Saturated smoothly, d_sat(d) = d_max tanh(d / d_max), as in the ego's model
   (DESIGN.md item 6), so that far vehicles do not swamp the sum;
+- vehicles behind the agent (now) count with ``rear_weight`` (0 by default),
+  those ahead with 1. A departure from the paper's plain sum over j: braking
+  moves an agent away from the cars ahead and towards the cars behind at the
+  same rate, so with both counted a defensive agent with a follower 14 m back
+  gained nothing by yielding to a car nosing in 6.5 m ahead (scene A.2's
+  middle agent held its speed, and at 5.5 m yielded by only 0.5 m/s²). A
+  driver keeps its distance from what it could run into and leaves the gap
+  behind it to its follower, as IDM does;
 - x̄^i(τ): the agent's lane centre from its current position advanced at v̄.
   At v = v̄ the third feature penalises the longitudinal displacement ½|a|τ²
   that a manoeuvre causes (plus the constant lateral offset); below v̄ it
   pulls the agent back up to speed along with the first feature.
 
 Why it yields or not: at v = v̄, braking by |a| costs (φ1 Στ + φ3 Σ½τ²)|a| and
-gains φ2 Σ½τ² Σ_j d_sat'(d_j)|a| from the vehicles ahead (minus those behind).
+gains φ2 Σ½τ² Σ_j d_sat'(d_j)|a| from the vehicles ahead (minus rear_weight
+times that of those behind).
 Over 3 s the defensive φ = (0.2, 0.6, 0.2) brakes while Σ d_sat' > 0.66 (one
 car ahead closer than d = 0.67 d_max = 8 m), the aggressive (0.5, 0.25, 0.25)
 would need Σ d_sat' > 2.97, i.e. three cars touching it, and in practice never
-yields. With the presets' 14 m spacing in lane neither brakes for the others.
+yields. With the presets' 14 m spacing in lane neither brakes for the others
+(a car 14 m ahead: Σ d_sat' = 0.32); a defensive agent with one 14 m ahead
+also brakes for a car in the next lane up to 5.6 m ahead of it (d < 13.6 m).
 
 Safety: a candidate that brings the agent within ``min_gap`` (bumper to bumper;
 or closer than it is now, if it is already closer) of a vehicle ahead of it
@@ -92,6 +103,12 @@ class DriverConfig:
     vehicle_length: float = Vehicle.LENGTH  # [m] L, body length of every vehicle
     vehicle_width: float = Vehicle.WIDTH  # [m] W, body width of every vehicle
     min_gap: float = 2.0  # [m] bumper gap to a leader in its lane the agent never plans below
+    # [-] weight of the vehicles behind the agent now in its distance sum (those
+    # ahead count 1). 0: a driver keeps its distance from what it could run into
+    # and leaves the gap behind it to its follower, as IDM does; with 1 the car
+    # behind cancels the one cutting in ahead, and a defensive agent with a
+    # follower 14 m back did not yield to a car nosing in 1.5 m ahead (A.2).
+    rear_weight: float = 0.0
     max_speed: float = 40.0  # [m/s] speed cap (highway-env's Vehicle.MAX_SPEED)
 
     def __post_init__(self):
@@ -106,6 +123,8 @@ class DriverConfig:
                 raise ConfigError(f"DriverConfig: {name} must be positive")
         if self.lateral_weight < 0 or self.min_gap < 0:
             raise ConfigError("DriverConfig: lateral_weight and min_gap must be non-negative")
+        if not 0.0 <= self.rear_weight <= 1.0:
+            raise ConfigError(f"DriverConfig: rear_weight must be in [0, 1], got {self.rear_weight!r}")
 
     @property
     def steps(self) -> int:
@@ -173,7 +192,10 @@ def driver_features(state: np.ndarray, others: np.ndarray, others_mask: np.ndarr
     L, W = cfg.vehicle_length, cfg.vehicle_width
     d = np.abs(ds) + cfg.lateral_weight * np.maximum(dl[:, None] - W, 0.0)
     d_sat = cfg.distance_cap * np.tanh(d / cfg.distance_cap)
-    dist = (d_sat * mask[:, None, :, None]).sum(axis=(-1, -2))
+    # ahead / behind from where they are now, so a car's weight does not jump
+    # between candidates or along the horizon
+    weight = np.where(others[..., 0] >= s0[:, None], 1.0, cfg.rear_weight) * mask  # (N, J)
+    dist = (d_sat * weight[:, None, :, None]).sum(axis=(-1, -2))
 
     # leaders: ahead and overlapping the agent's body laterally now. A leader
     # already closer than min_gap (one that has just cut in) must not get closer
