@@ -93,6 +93,12 @@ def test_config_validation():
         LaneChangeConfig.from_dict({"driver": {"horizn": 2.0}})
     with pytest.raises(ConfigError, match=r"switch: unknown field\(s\) \['t'\]"):
         lane_change_scene("B.2", switch={"t": 3})
+    with pytest.raises(ConfigError, match=r"switch: missing field\(s\) \['agent', 'phi'\]"):
+        lane_change_scene("A.1", switch={"step": 3})  # A.1 has no switch to change
+    with pytest.raises(ConfigError, match="driver: expected a DriverConfig"):
+        lane_change_scene("A.1", driver=None)
+    with pytest.raises(ConfigError, match="randomization: expected a mapping"):
+        LaneChangeConfig.from_dict({"randomization": "yes"})
     cfg = lane_change_scene("B.2", switch={"step": 30}, driver={"min_gap": 1.5})
     assert cfg.switch.step == 30 and cfg.switch.agent == 0 and cfg.driver.min_gap == 1.5
     assert cfg.driver.horizon == DriverConfig().horizon

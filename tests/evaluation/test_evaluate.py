@@ -104,6 +104,18 @@ def test_resume_with_another_config_names_the_fields(in_process, tmp_path):
         run_evaluation(tiny(), tmp_path / "other", progress=False)
 
 
+def test_resume_refuses_a_config_written_before_a_field_existed(in_process):
+    # a run folder from an older torchprobe: its config.yaml lacks a field added since,
+    # whose default may differ from what that run used; resuming would mix the two
+    _, folder, _ = in_process
+    path = folder / "config.yaml"
+    saved = yaml.safe_load(path.read_text())
+    del saved["planner"]["chance"]["circles"]
+    path.write_text(yaml.safe_dump(saved, sort_keys=False))
+    with pytest.raises(ConfigError, match=r"planner\.chance\.circles: saved 'absent \(written by an older"):
+        run_evaluation(tiny(), folder, progress=False)
+
+
 def test_unknown_scene_fails_when_the_run_starts_not_when_loading(tmp_path):
     cfg = tiny("scene=intersection_mcc")  # loads: scenes may be registered later
     with pytest.raises(ConfigError, match="scene"):

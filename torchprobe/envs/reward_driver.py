@@ -35,7 +35,7 @@ vehicles (J) and horizon steps (T):
   moves an agent away from the cars ahead and towards the cars behind at the
   same rate, so with both counted a defensive agent with a follower 14 m back
   gained nothing by yielding to a car nosing in 6.5 m ahead (scene A.2's
-  middle agent held its speed, and at 5.5 m yielded by only 0.5 m/s²). A
+  middle agent held its speed). A
   driver keeps its distance from what it could run into and leaves the gap
   behind it to its follower, as IDM does;
 - x̄^i(τ): the agent's lane centre from its current position advanced at v̄.
@@ -46,12 +46,15 @@ vehicles (J) and horizon steps (T):
 Why it yields or not: at v = v̄, braking by |a| costs (φ1 Στ + φ3 Σ½τ²)|a| and
 gains φ2 Σ½τ² Σ_j d_sat'(d_j)|a| from the vehicles ahead (minus rear_weight
 times that of those behind).
-Over 3 s the defensive φ = (0.2, 0.6, 0.2) brakes while Σ d_sat' > 0.66 (one
-car ahead closer than d = 0.67 d_max = 8 m), the aggressive (0.5, 0.25, 0.25)
-would need Σ d_sat' > 2.97, i.e. three cars touching it, and in practice never
-yields. With the presets' 14 m spacing in lane neither brakes for the others
-(a car 14 m ahead: Σ d_sat' = 0.32); a defensive agent with one 14 m ahead
-also brakes for a car in the next lane up to 5.6 m ahead of it (d < 13.6 m).
+Over 3 s, for small |a|, the defensive φ = (0.2, 0.6, 0.2) brakes while
+Σ d_sat' > 0.66 (one car ahead closer than d = 0.67 d_max = 8 m), the
+aggressive (0.5, 0.25, 0.25) would need Σ d_sat' > 2.97, i.e. three cars
+touching it, and in practice never yields. With the presets' 14 m spacing in
+lane neither brakes for the others (a car 14 m ahead: Σ d_sat' = 0.32); a
+defensive agent with one 14 m ahead also brakes for a car in the next lane up
+to 5.6 m ahead of it (d < 13.6 m). With the default candidates (0.5 m/s²
+apart) the first step, -0.5, pays off only closer: 7.25 m for one car in its
+lane, 4.25 m for the car in the next lane.
 
 Safety: a candidate that brings the agent within ``min_gap`` (bumper to bumper;
 or closer than it is now, if it is already closer) of a vehicle ahead of it
@@ -107,7 +110,8 @@ class DriverConfig:
     # ahead count 1). 0: a driver keeps its distance from what it could run into
     # and leaves the gap behind it to its follower, as IDM does; with 1 the car
     # behind cancels the one cutting in ahead, and a defensive agent with a
-    # follower 14 m back did not yield to a car nosing in 1.5 m ahead (A.2).
+    # follower 14 m back did not yield to a car nosing in 6.5 m ahead, centre
+    # to centre (A.2).
     rear_weight: float = 0.0
     max_speed: float = 40.0  # [m/s] speed cap (highway-env's Vehicle.MAX_SPEED)
 

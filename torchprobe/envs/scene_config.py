@@ -22,6 +22,16 @@ def _check_fields(name: str, cls: type, values: Mapping[str, Any]) -> None:
         raise ConfigError(f"{name}: unknown field(s) {unknown}")
 
 
+def _build(name: str, cls: type, values: Mapping[str, Any]):
+    """``cls(**values)``, with unknown and missing required fields named."""
+    _check_fields(name, cls, values)
+    missing = [f.name for f in dataclasses.fields(cls) if f.name not in values
+               and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    if missing:
+        raise ConfigError(f"{name}: missing field(s) {missing}")
+    return cls(**values)
+
+
 class SceneConfigMixin:
     """Mixed into the scene dataclasses (see the module docstring)."""
 
@@ -65,9 +75,11 @@ class SceneConfigMixin:
         d = dict(d)
         _check_fields(cls.__name__, cls, d)
         for name, sub in cls._nested.items():
-            if isinstance(d.get(name), Mapping):
-                _check_fields(name, sub, d[name])
-                d[name] = sub(**d[name])
+            value = d.get(name)
+            if isinstance(value, Mapping):
+                d[name] = _build(name, sub, value)
+            elif value is not None and not isinstance(value, sub):
+                raise ConfigError(f"{name}: expected a mapping of {sub.__name__} fields, got {value!r}")
         return cls(**d)
 
     def replace(self, **overrides):
