@@ -7,7 +7,9 @@ P(collision) <= ε_k becomes the linearised half-plane
 
 with a the unit vector from the mode mean to the ego's nominal position.
 Here the nominal position is the current plan iterate (detached), i.e. the
-constraint is re-linearised at every solver iteration.
+constraint is re-linearised at every solver iteration. Bodies can be covered by
+several circles each (:func:`chance_margins`); the half-plane is then taken per
+pair of circles.
 """
 from __future__ import annotations
 
@@ -19,27 +21,111 @@ Tensor = torch.Tensor
 INACTIVE = 1e6
 
 
+def circle_offsets(circles: int, length: float, dtype=torch.float32, device="cpu") -> Tensor:
+    """Centres of ``circles`` equal circles along a body of ``length`` [m]: (C,)
+    offsets from the vehicle's centre along its heading (0 for one circle)."""
+    j = torch.arange(circles, dtype=dtype, device=device)
+    return ((j + 0.5) / circles - 0.5) * length
+
+
+def _fill_nearest(tangent: Tensor, known: Tensor) -> tuple[Tensor, Tensor]:
+    """Unknown entries along the step axis (-2) take the nearest known one
+    before them, else the nearest after. tangent (..., T, 2), known (..., T)."""
+    T = known.shape[-1]
+    t = torch.arange(T, device=known.device).expand_as(known)
+    before = torch.where(known, t, torch.full_like(t, -1)).cummax(dim=-1).values
+    after = T - 1 - torch.where(known.flip(-1), t, torch.full_like(t, -1)).cummax(dim=-1).values.flip(-1)
+    src = torch.where(before >= 0, before, after).clamp(0, T - 1)  # after = T where none follows
+    filled = torch.gather(tangent, -2, src[..., None].expand_as(tangent))
+    return filled, known.any(-1, keepdim=True).expand_as(known)
+
+
+def path_headings(means: Tensor, min_step: float = 0.02) -> tuple[Tensor, Tensor]:
+    """Unit tangents of agent mode paths, and where they are known.
+
+    means: (B, N, K, T, 2) -> tangent (B, N, K, T, 2), known (B, N, K, T) bool.
+    A step shorter than ``min_step`` [m] (standing) takes the direction of the
+    mode's nearest longer step (an agent braking to a stop keeps the heading
+    it stopped with); a mode that stands throughout takes that of the agent's
+    first mode that moves at that step. Where no mode of the agent moves, the
+    heading is unknown (tangent 0).
+    """
+    if means.shape[-2] > 1:
+        step = torch.cat([means[..., 1:2, :] - means[..., 0:1, :], means[..., 1:, :] - means[..., :-1, :]], dim=-2)
+    else:
+        step = torch.zeros_like(means)
+    n = step.norm(dim=-1)
+    known = n >= min_step
+    tangent = torch.where(known[..., None], step / n.clamp_min(1e-9)[..., None], torch.zeros_like(step))
+    tangent, known = _fill_nearest(tangent, known)
+    # modes that never move: the first moving mode of the same agent
+    first = known.to(torch.int64).argmax(dim=-2, keepdim=True)  # (B, N, 1, T)
+    other = torch.gather(tangent, -3, first[..., None].expand(*first.shape, 2)).expand_as(tangent)
+    tangent = torch.where(known[..., None], tangent, other)
+    known = known | known.any(dim=-2, keepdim=True)
+    return torch.where(known[..., None], tangent, torch.zeros_like(tangent)), known
+
+
 def chance_margins(ego_pos: Tensor, means: Tensor, covs: Tensor, probs: Tensor, mask: Tensor,
-                   epsilon: float, r_safe: float) -> Tensor:
+                   epsilon: float, r_safe: float, ego_heading: Tensor | None = None,
+                   circles: int = 1, length: float = 5.0, width: float = 2.0) -> Tensor:
     """Constraint values g (>= 0 means satisfied).
+
+    With ``circles`` > 1 each body (the ego's and every agent mode's) is covered
+    by that many circles along its heading, and g is the smallest margin over
+    the circle pairs: a single point per vehicle lets a 5 m car turn its nose
+    into the flank of one passing beside it while the centres stay 4.5 m apart
+    (measured: CC-MPC's Monte Carlo collisions). An agent mode's heading is its
+    path's tangent (:func:`path_headings`); the circles share the mode's
+    covariance. An agent whose heading is unknown (no mode moves) gets one
+    circle at its centre, and the pair distance grows by what covers its
+    whole body, sqrt((length/2)² + (width/2)²) - r_safe/2.
+
+    The risk budget holds per circle pair: the chance that some pair of the
+    two bodies comes closer than r_safe is at most C² ε_k (union bound), near
+    ε_k in practice as the pairs move together (measured 5.4 % for ε_k = 5 %,
+    side by side).
 
     Args:
         ego_pos: (B, T, 2) plan positions at t = 1..T.
         means: (B, N, K, T, 2); covs: (B, N, K, T, 2, 2); probs: (B, N, K); mask: (B, N).
         epsilon: per-mode violation probability ε_k (the same for every mode,
             so Σ_k p_k ε_k = ε).
-        r_safe: safety radius [m].
+        r_safe: least distance [m] between the points (one circle) or circle
+            centres of two vehicles.
+        ego_heading: (B, T) [rad] the plan's headings (needed for circles > 1).
+        circles: circles per body; length, width: body size [m] (the circles are
+            spread over the length; the width sizes the cover of an agent whose
+            heading is unknown).
     Returns:
         g: (B, N, K, T) in metres; INACTIVE where there is no constraint.
     """
-    diff = ego_pos[:, None, None] - means  # (B, N, K, T, 2)
+    if circles > 1:
+        if ego_heading is None:
+            raise ValueError("chance_margins: ego_heading is needed for circles > 1")
+        off = circle_offsets(circles, length, ego_pos.dtype, ego_pos.device)  # (C,)
+        ego_dir = torch.stack([torch.cos(ego_heading), torch.sin(ego_heading)], dim=-1)  # (B, T, 2)
+        ego_c = ego_pos[..., None, :] + off[:, None] * ego_dir[..., None, :]  # (B, T, C, 2)
+        tangent, known = path_headings(means)  # (B, N, K, T, 2), 0 where unknown: circles at the centre
+        agent_c = means[..., None, :] + off[:, None] * tangent[..., None, :]  # (B, N, K, T, C, 2)
+        body = (0.25 * length * length + 0.25 * width * width) ** 0.5
+        extra = torch.where(known, 0.0, max(body - 0.5 * r_safe, 0.0))[..., None, None]  # (B, N, K, T, 1, 1)
+        # every ego circle against every agent circle: (B, N, K, T, C_ego, C_agent, 2)
+        diff = ego_c[:, None, None, :, :, None, :] - agent_c[..., None, :, :]
+        cov = covs[..., None, None, :, :]
+    else:
+        diff = ego_pos[:, None, None] - means  # (B, N, K, T, 2)
+        cov = covs
     nominal = diff.detach()
     norm = torch.linalg.vector_norm(nominal, dim=-1, keepdim=True).clamp_min(1e-6)
     a = nominal / norm
     proj = (a * diff).sum(-1)
-    spread = torch.sqrt(torch.einsum("...i,...ij,...j->...", a, covs, a).clamp_min(0.0))
+    spread = torch.sqrt(torch.einsum("...i,...ij,...j->...", a, cov, a).clamp_min(0.0))
     z = torch.special.ndtri(torch.tensor(1.0 - epsilon, dtype=ego_pos.dtype, device=ego_pos.device))
     g = proj - r_safe - z * spread
+    if circles > 1:
+        g = g - extra
+        g = g.flatten(-2).amin(dim=-1)  # the closest pair binds
     active = mask[:, :, None, None] & (probs > 0)[..., None]
     return torch.where(active, g, torch.full_like(g, INACTIVE))
 

@@ -187,13 +187,27 @@ class BeliefConfig:
 class ChanceConfig:
     """CC-MPC chance constraints (DESIGN.md Baselines, after Ren et al. 2023).
 
-    Per agent, mode and step: a^T (p^e - μ_k) >= r_safe + Φ^-1(1 - ε_k) |C_k^½ a|,
-    a the unit vector from the mode mean to the ego's position; ε_k = epsilon
-    for every mode, so that the budget Σ_k p_k ε_k = epsilon holds.
+    Per agent, mode, step and pair of footprint circles (one on the ego, one on
+    the agent mode): a^T (p^e - μ_k) >= r_safe + Φ^-1(1 - ε_k) |C_k^½ a|, a the
+    unit vector from the agent circle to the ego circle; ε_k = epsilon for every
+    mode, so that the budget Σ_k p_k ε_k = epsilon holds per circle pair (per
+    pair of bodies at most circles² times that, see torchprobe.chance).
     """
 
     epsilon: float = 0.05  # total collision-risk budget per agent and step
-    r_safe: float = 3.0  # [m] safety radius between centres
+    # Each body is covered by `circles` circles along its heading, spread over
+    # `length`; r_safe is the least distance between two vehicles' circle centres
+    # (an agent standing still, heading unknown, gets one circle covering its body).
+    # 2 circles of radius 1.625 m cover a 5 x 2 m car (corner at 1.60 m from its
+    # circle's centre), so r_safe = 3.25 m keeps the bodies apart; a car in the
+    # next lane (4 m) leaves 0.75 m for the uncertainty. With one point per
+    # vehicle (circles 1, r_safe 3 m, the previous default) the ego turned its
+    # nose into a car passing beside it, centres 4.5 m apart (Monte Carlo lane
+    # change, seed 3: a collision at 2.1 s).
+    r_safe: float = 3.25  # [m]
+    circles: int = 2  # circles per body (1: the centre point only)
+    length: float = 5.0  # [m] body length the circles are spread over (highway-env's Vehicle.LENGTH)
+    width: float = 2.0  # [m] body width: sizes the cover of an agent standing still (heading unknown)
     penalty: float = 10.0  # ρ of the augmented Lagrangian [1/m²]
     multiplier_every: int = 5  # Adam iterations between multiplier updates
 
@@ -202,6 +216,10 @@ class ChanceConfig:
             raise ConfigError(f"{path}.epsilon: expected a value in (0, 1), got {self.epsilon}")
         _non_negative(path, "r_safe", self.r_safe)
         _positive(path, "penalty", self.penalty)
+        if not isinstance(self.circles, int) or isinstance(self.circles, bool) or self.circles < 1:
+            raise ConfigError(f"{path}.circles: expected an integer >= 1, got {self.circles!r}")
+        _positive(path, "length", self.length)
+        _positive(path, "width", self.width)
         _positive(path, "multiplier_every", self.multiplier_every)
 
 

@@ -23,7 +23,10 @@ class ChanceTerm(CostTerm):
     def value(self, ev: Evaluation):
         s = ev.scene
         p = s.prediction
-        g = chance_margins(ev.ego_pos, p.means, p.covs, p.probs, s.mask, self.cfg.epsilon, self.cfg.r_safe)
+        c = self.cfg
+        g = chance_margins(ev.ego_pos, p.means, p.covs, p.probs, s.mask, c.epsilon, c.r_safe,
+                           ego_heading=ev.states[:, 1:, 2], circles=c.circles, length=c.length,
+                           width=c.width)
         lam = ev.aux.get("multipliers")
         if lam is None:
             lam = torch.zeros_like(g)

@@ -219,9 +219,11 @@ class Planner:
         from ..dynamics import rollout
 
         p = rows.prediction
-        pos = rollout(rows.state0, u, rows.cfg.dt)[:, 1:, :2]
+        states = rollout(rows.state0, u, rows.cfg.dt)[:, 1:]
         c = self.cfg.chance
-        return chance_margins(pos, p.means, p.covs, p.probs, rows.mask, c.epsilon, c.r_safe)
+        return chance_margins(states[..., :2], p.means, p.covs, p.probs, rows.mask, c.epsilon, c.r_safe,
+                              ego_heading=states[..., 2], circles=c.circles, length=c.length,
+                              width=c.width)
 
     def _solve(self, rows: PreparedScene, u0: Tensor, bounds: Tensor):
         """Adam on z for every row; returns best controls (R, T, 2), best objective (R,),
