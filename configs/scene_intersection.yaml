@@ -9,6 +9,9 @@ planner:
     utility: {frame: reference}
     alpha2: 20           # safety x2 with the progress price below (seeds 0-23, probing: 14 of 24 across,
                          # 2 collisions, 8 timeouts; without both 6 / 2 / 16)
+    barrier: {L: 6}      # keep 6 sigma, not 4: the probing planners' collisions came at 3.2-3.5 m centre to
+                         # centre, bodies touching at an angle (probing, its 6 collision seeds + 6 others:
+                         # 1 collision, 8 across; L 4: 6 / 4; L 8: 0 / 8, but 3 of 12 across on seeds 12-24)
 loop:
   reference:
     progress_weight: 2     # [cost/m] standing still at the "stop" candidate is otherwise free: the ego waited to the time limit
