@@ -66,9 +66,42 @@ def path_headings(means: Tensor, min_step: float = 0.02) -> tuple[Tensor, Tensor
     return torch.where(known[..., None], tangent, torch.zeros_like(tangent)), known
 
 
+def _margin(diff: Tensor, cov: tuple[Tensor, Tensor, Tensor], z: float) -> Tensor:
+    """aᵀ diff - z |C^½ a| with a the detached unit vector of diff: (..., 2) -> (...);
+    cov: C's entries (c00, c01, c11), each (...).
+
+    aᵀ diff equals |diff| in value and gradient (d|x|/dx = x/|x| = a), and the
+    spread |C^½ a| is constant for the solver, so the distance carries the
+    gradient and the spread needs none."""
+    dist = torch.sqrt((diff * diff).sum(-1).clamp_min(1e-12))
+    with torch.no_grad():
+        a0, a1 = diff[..., 0] / dist, diff[..., 1] / dist
+        # aᵀ C a written out (an einsum here cost more than the rest)
+        quad = a0 * a0 * cov[0] + 2.0 * a0 * a1 * cov[1] + a1 * a1 * cov[2]
+        spread = torch.sqrt(quad.clamp_min(0.0))
+    return dist - z * spread
+
+
+def agent_circles(means: Tensor, circles: int, length: float, width: float, r_safe: float
+                  ) -> tuple[Tensor, Tensor]:
+    """Footprint circles of every agent mode (plan-independent: the solver
+    computes them once per plan and hands them to :func:`chance_margins`).
+
+    means: (B, N, K, T, 2) -> centres (B, N, K, T, C, 2), extra (B, N, K, T, 1, 1)
+    [m], the pair distance added where the heading is unknown (see chance_margins).
+    """
+    off = circle_offsets(circles, length, means.dtype, means.device)
+    tangent, known = path_headings(means)  # 0 where unknown: circles at the centre
+    centres = means[..., None, :] + off[:, None] * tangent[..., None, :]
+    body = (0.25 * length * length + 0.25 * width * width) ** 0.5
+    extra = torch.where(known, 0.0, max(body - 0.5 * r_safe, 0.0)).to(means.dtype)[..., None, None]
+    return centres, extra
+
+
 def chance_margins(ego_pos: Tensor, means: Tensor, covs: Tensor, probs: Tensor, mask: Tensor,
                    epsilon: float, r_safe: float, ego_heading: Tensor | None = None,
-                   circles: int = 1, length: float = 5.0, width: float = 2.0) -> Tensor:
+                   circles: int = 1, length: float = 5.0, width: float = 2.0,
+                   agents: tuple[Tensor, Tensor] | None = None) -> Tensor:
     """Constraint values g (>= 0 means satisfied).
 
     With ``circles`` > 1 each body (the ego's and every agent mode's) is covered
@@ -97,35 +130,30 @@ def chance_margins(ego_pos: Tensor, means: Tensor, covs: Tensor, probs: Tensor, 
         circles: circles per body; length, width: body size [m] (the circles are
             spread over the length; the width sizes the cover of an agent whose
             heading is unknown).
+        agents: :func:`agent_circles` of ``means`` with the same settings, if
+            already computed (the solver calls this every iteration).
     Returns:
         g: (B, N, K, T) in metres; INACTIVE where there is no constraint.
     """
+    z = float(torch.special.ndtri(torch.tensor(1.0 - epsilon, dtype=torch.float64)))
+    cov = tuple(covs[..., i, j].contiguous() for i, j in ((0, 0), (0, 1), (1, 1)))  # read once, used C² times
     if circles > 1:
         if ego_heading is None:
             raise ValueError("chance_margins: ego_heading is needed for circles > 1")
         off = circle_offsets(circles, length, ego_pos.dtype, ego_pos.device)  # (C,)
         ego_dir = torch.stack([torch.cos(ego_heading), torch.sin(ego_heading)], dim=-1)  # (B, T, 2)
-        ego_c = ego_pos[..., None, :] + off[:, None] * ego_dir[..., None, :]  # (B, T, C, 2)
-        tangent, known = path_headings(means)  # (B, N, K, T, 2), 0 where unknown: circles at the centre
-        agent_c = means[..., None, :] + off[:, None] * tangent[..., None, :]  # (B, N, K, T, C, 2)
-        body = (0.25 * length * length + 0.25 * width * width) ** 0.5
-        extra = torch.where(known, 0.0, max(body - 0.5 * r_safe, 0.0))[..., None, None]  # (B, N, K, T, 1, 1)
-        # every ego circle against every agent circle: (B, N, K, T, C_ego, C_agent, 2)
-        diff = ego_c[:, None, None, :, :, None, :] - agent_c[..., None, :, :]
-        cov = covs[..., None, None, :, :]
+        agent_c, extra = agents if agents is not None else agent_circles(means, circles, length, width, r_safe)
+        # every ego circle against every agent circle, one (B, N, K, T) pair at a time
+        # (measured: 1.5x faster than broadcasting a (..., C, C, 2) difference); the closest pair binds
+        g = None
+        for i in range(circles):
+            ego_i = (ego_pos + off[i] * ego_dir)[:, None, None]  # (B, 1, 1, T, 2)
+            for j in range(circles):
+                g_ij = _margin(ego_i - agent_c[..., j, :], cov, z)
+                g = g_ij if g is None else torch.minimum(g, g_ij)
+        g = g - r_safe - extra[..., 0, 0]
     else:
-        diff = ego_pos[:, None, None] - means  # (B, N, K, T, 2)
-        cov = covs
-    nominal = diff.detach()
-    norm = torch.linalg.vector_norm(nominal, dim=-1, keepdim=True).clamp_min(1e-6)
-    a = nominal / norm
-    proj = (a * diff).sum(-1)
-    spread = torch.sqrt(torch.einsum("...i,...ij,...j->...", a, cov, a).clamp_min(0.0))
-    z = torch.special.ndtri(torch.tensor(1.0 - epsilon, dtype=ego_pos.dtype, device=ego_pos.device))
-    g = proj - r_safe - z * spread
-    if circles > 1:
-        g = g - extra
-        g = g.flatten(-2).amin(dim=-1)  # the closest pair binds
+        g = _margin(ego_pos[:, None, None] - means, cov, z) - r_safe
     active = mask[:, :, None, None] & (probs > 0)[..., None]
     return torch.where(active, g, torch.full_like(g, INACTIVE))
 
