@@ -280,10 +280,8 @@ class IntersectionConfig(SceneConfigMixin):
         if not self.idm_delta > 0:
             raise ConfigError(f"idm_delta: the IDM exponent must be > 0, got {self.idm_delta!r}")
         # spawns inside the approach lanes, and apart on a shared approach even after jitter
+        self._check_nested()
         r = self.randomization
-        if r is not None and not isinstance(r, IntersectionRandomization):
-            raise ConfigError(f"randomization: expected None or an IntersectionRandomization (or a dict of its "
-                              f"fields), got {type(r).__name__}")
         jitter = r.position_jitter if r is not None else 0.0
         ego_jitter = jitter if (r is not None and r.jitter_ego) else 0.0
         spawns = [("ego_s", EGO_APPROACH, float(self.ego_s), ego_jitter)]

@@ -169,12 +169,7 @@ class LaneChangeConfig(SceneConfigMixin):
         if abs(self.ego_lane - self.target_lane) != 1:
             raise ConfigError(f"target_lane: must be next to ego_lane {self.ego_lane}, got {self.target_lane}")
         self._check_timing()
-        for name, kind, optional in (("switch", BehaviourSwitch, True), ("randomization", Randomization, True),
-                                     ("driver", DriverConfig, False)):
-            value = getattr(self, name)
-            if not (isinstance(value, kind) or (optional and value is None)):
-                raise ConfigError(f"{name}: expected {'None or ' if optional else ''}a {kind.__name__} "
-                                  f"(or a mapping of its fields), got {value!r}")
+        self._check_nested(required=("driver",))
         if self.switch is not None and self.switch.agent >= n:
             raise ConfigError(f"switch.agent: {self.switch.agent} but there are {n} agents")
         if self.v_bar < 0 or self.ego_speed < 0 or any(v < 0 for v in self.agent_speed):

@@ -38,6 +38,16 @@ class SceneConfigMixin:
     #: nested dataclass fields: name -> class (built from a mapping by from_dict / replace)
     _nested: ClassVar[dict[str, type]] = {}
 
+    def _check_nested(self, required: tuple[str, ...] = ()) -> None:
+        """Raise unless every ``_nested`` field holds its class (or None, unless it
+        is ``required``)."""
+        for name, kind in self._nested.items():
+            value = getattr(self, name)
+            optional = name not in required
+            if not (isinstance(value, kind) or (optional and value is None)):
+                raise ConfigError(f"{name}: expected {'None or ' if optional else ''}a {kind.__name__} "
+                                  f"(or a mapping of its fields), got {value!r}")
+
     def _check_timing(self) -> None:
         """Raise unless the frequencies are positive integers, the simulation's a
         multiple of the control rate, and the duration whole control steps."""

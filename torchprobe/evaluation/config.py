@@ -112,17 +112,20 @@ def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: d}
 
 
-def fields_absent(raw: Any, cfg: EvalConfig, ignore: tuple[str, ...] = EXECUTION_FIELDS) -> list[str]:
-    """Dotted fields of ``cfg`` that a saved, fully resolved config mapping ``raw``
-    does not have: it was written before they existed, and loading it fills in
-    today's defaults, which need not be what that run used."""
+def fields_absent(raw: Any, cfg: EvalConfig, ignore: tuple[str, ...] = EXECUTION_FIELDS
+                  ) -> list[tuple[str, Any]]:
+    """[(dotted field, value in ``cfg``)] for the fields that a saved, fully
+    resolved config mapping ``raw`` does not have: it was written before they
+    existed, and loading it fills in today's defaults, which need not be what
+    that run used."""
     have = _flatten(raw if isinstance(raw, dict) else {})
 
     def present(key: str) -> bool:
         # or a saved leaf above it (a sub-config saved as None: config_differences reports that)
         parts = key.split(".")
         return any(".".join(parts[:i]) in have for i in range(1, len(parts) + 1))
-    return sorted(k for k in _flatten(to_dict(cfg)) if k.split(".")[0] not in ignore and not present(k))
+    return sorted((k, v) for k, v in _flatten(to_dict(cfg)).items()
+                  if k.split(".")[0] not in ignore and not present(k))
 
 
 def config_differences(saved: EvalConfig, new: EvalConfig, ignore: tuple[str, ...] = EXECUTION_FIELDS

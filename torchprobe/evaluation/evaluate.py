@@ -55,7 +55,7 @@ import yaml
 
 from ..config import ConfigError, PlannerConfig, to_dict
 from ..runner.config import LoopConfig
-from .config import EXECUTION_FIELDS, EvalConfig, _flatten, config_differences, fields_absent, load_eval_config
+from .config import EXECUTION_FIELDS, EvalConfig, config_differences, fields_absent, load_eval_config
 from .store import ResultStore, episode_key
 
 #: Row fields that depend on the machine and the batching, not on the episode.
@@ -367,8 +367,7 @@ def prepare_folder(cfg: EvalConfig, folder: Path, resume: bool = True) -> None:
         diff = config_differences(saved, cfg)
         with open(saved_path, encoding="utf-8") as fh:
             absent = fields_absent(yaml.safe_load(fh), cfg)
-        diff += [(k, "absent (written by an older torchprobe)", v) for k, v in _flatten(to_dict(cfg)).items()
-                 if k in absent]
+        diff += [(k, "absent (written by an older torchprobe)", v) for k, v in absent]
         if diff:
             lines = "\n".join(f"  {k}: saved {a!r}, now {b!r}" for k, a, b in diff)
             raise ConfigError(f"run folder {folder} was started with a different config, so its results "
