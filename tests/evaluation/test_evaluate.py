@@ -251,6 +251,11 @@ def test_sigint_stops_the_pool_cleanly_with_a_resume_command(tmp_path, capsys):
     """Ctrl-C while the pool runs: exit code 130, the workers stopped, a clean store,
     and the command that resumes. The signal is sent to this process from a thread
     once the first line is stored (the workers ignore SIGINT: they are not sent one)."""
+    # workers of earlier tests' pools exit on their own after close() (seconds, more
+    # under load): wait for them, so that the check below sees this run's workers only
+    # (found: CI's full suite failed on a straggler now and then, never this test alone)
+    for p in multiprocessing.active_children():
+        p.join(timeout=60)
     folder = tmp_path / "run"
     results = folder / "results.jsonl"
     running = threading.Event()
