@@ -164,7 +164,7 @@ def test_truncates_on_integer_step_count():
         if term or trunc:
             break
     assert (k, trunc, term) == (13, True, False)
-    assert IntersectionConfig().duration_steps == 200
+    assert IntersectionConfig().duration_steps == 300
 
 
 # --------------------------------------------------------------------------- determinism

@@ -213,7 +213,12 @@ class IntersectionConfig(SceneConfigMixin):
     regulation_frequency: int = 5  # [Hz] right-of-way checks per second (highway-env: 2); divides simulation_frequency
     conflict_horizon: float = 4.0  # [s] constant-speed prediction horizon of the checks (highway-env: 3)
     gap_speed: float = 8.0  # [m/s] "gap_acceptance": least speed at which a vehicle before the box is predicted
-    duration: float = 20.0  # [s] episode length; must be a whole number of control steps
+    # [s] episode length; must be a whole number of control steps. 30, not 20: success is
+    # "leaves the intersection without collision", and the limit is there to end deadlocks.
+    # At 20 s, 18 of 50 Monte Carlo episodes of the probing planner timed out; allowed 40 s,
+    # 17 of those 18 crossed, without collision, at 20.1-25.8 s (the ego queued behind an
+    # IDM vehicle that waited at the box for crossing traffic); one still timed out.
+    duration: float = 30.0
     simulation_frequency: int = 20  # [Hz] simulator sub-steps per second; a multiple of policy_frequency
     policy_frequency: int = 10  # [Hz] control steps per second
     seed: Optional[int] = None  # seed of the first reset() that gets none (later ones continue its stream)
