@@ -59,9 +59,9 @@ def test_b_scenes_merge_safely(outcome):
     assert r.merged_ahead_of == 0 and r.time_to_merge < 7.0
 
 
-@pytest.mark.xfail(strict=True, reason="not reproduced: the ego merges behind the trailing (aggressive) "
-                   "vehicle in A.2; it never noses in beside the defensive middle vehicle (which now yields "
-                   "when it does): that gap's candidate cuts in beside vehicle 2 and scores worst (README, Scenarios)")
+@pytest.mark.xfail(strict=True, reason="not reproduced: A.2 plays out as A.3 (behind the trailing vehicle): "
+                   "vehicle 2 reacts only to what is ahead of it and the ego never gets ahead of it; that gap's "
+                   "candidate cuts in beside vehicle 2 and scores worst (README, Scenarios)")
 def test_a2_merges_ahead_of_the_defensive_middle_vehicle(outcome):
     r = outcome["A.2"]
     assert r.merged_ahead_of == 1 and r.phi2_ranking[0] == 1
