@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchprobe.chance import chance_margins, circle_offsets, path_headings
+from torchprobe.chance import agent_circles, chance_margins, circle_offsets, covariance_entries, path_headings
 from torchprobe.config import ChanceConfig, ConfigError
 
 L, W = 5.0, 2.0
@@ -53,6 +53,10 @@ def test_circle_pairs_match_a_loop():
     means, covs, probs, mask = one_agent(path, C)
     g = chance_margins(torch.tensor(ego_pos[None]), means, covs, probs, mask, 0.05, 3.25,
                        ego_heading=torch.tensor(ego_h[None]), circles=2, length=L)
+    # the solver's path: the plan-independent agent circles and covariance entries computed once
+    g_pre = chance_margins(torch.tensor(ego_pos[None]), means, covs, probs, mask, 0.05, 3.25,
+                           ego_heading=torch.tensor(ego_h[None]), circles=2, length=L,
+                           agents=agent_circles(means, 2, L, W, 3.25), cov=covariance_entries(covs))
     z = 1.6448536269514722
     for t in range(T):
         best = math.inf
@@ -63,6 +67,7 @@ def test_circle_pairs_match_a_loop():
                 a = (pe - pa) / np.linalg.norm(pe - pa)
                 best = min(best, a @ (pe - pa) - 3.25 - z * math.sqrt(a @ C @ a))
         assert float(g[0, 0, 0, t]) == pytest.approx(best, abs=1e-9)
+        assert float(g_pre[0, 0, 0, t]) == pytest.approx(best, abs=1e-9)
 
 
 def rectangle(centre, heading):

@@ -82,6 +82,12 @@ def _margin(diff: Tensor, cov: tuple[Tensor, Tensor, Tensor], z: float) -> Tenso
     return dist - z * spread
 
 
+def covariance_entries(covs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(c00, c01, c11) of covs (..., 2, 2), each contiguous (...): what :func:`_margin`
+    reads, once per circle pair (plan-independent: the solver computes it once per plan)."""
+    return tuple(covs[..., i, j].contiguous() for i, j in ((0, 0), (0, 1), (1, 1)))
+
+
 def agent_circles(means: Tensor, circles: int, length: float, width: float, r_safe: float
                   ) -> tuple[Tensor, Tensor]:
     """Footprint circles of every agent mode (plan-independent: the solver
@@ -101,7 +107,8 @@ def agent_circles(means: Tensor, circles: int, length: float, width: float, r_sa
 def chance_margins(ego_pos: Tensor, means: Tensor, covs: Tensor, probs: Tensor, mask: Tensor,
                    epsilon: float, r_safe: float, ego_heading: Tensor | None = None,
                    circles: int = 1, length: float = 5.0, width: float = 2.0,
-                   agents: tuple[Tensor, Tensor] | None = None) -> Tensor:
+                   agents: tuple[Tensor, Tensor] | None = None,
+                   cov: tuple[Tensor, Tensor, Tensor] | None = None) -> Tensor:
     """Constraint values g (>= 0 means satisfied).
 
     With ``circles`` > 1 each body (the ego's and every agent mode's) is covered
@@ -130,13 +137,15 @@ def chance_margins(ego_pos: Tensor, means: Tensor, covs: Tensor, probs: Tensor, 
         circles: circles per body; length, width: body size [m] (the circles are
             spread over the length; the width sizes the cover of an agent whose
             heading is unknown).
-        agents: :func:`agent_circles` of ``means`` with the same settings, if
-            already computed (the solver calls this every iteration).
+        agents: :func:`agent_circles` of ``means`` with the same settings, and
+        cov: :func:`covariance_entries` of ``covs``, if already computed (the
+            solver calls this every iteration).
     Returns:
         g: (B, N, K, T) in metres; INACTIVE where there is no constraint.
     """
     z = float(torch.special.ndtri(torch.tensor(1.0 - epsilon, dtype=torch.float64)))
-    cov = tuple(covs[..., i, j].contiguous() for i, j in ((0, 0), (0, 1), (1, 1)))  # read once, used C² times
+    if cov is None:
+        cov = covariance_entries(covs)
     if circles > 1:
         if ego_heading is None:
             raise ValueError("chance_margins: ego_heading is needed for circles > 1")

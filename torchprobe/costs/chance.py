@@ -4,8 +4,8 @@
 
 with multipliers λ (B, N, K, T) kept by the solver in ``ev.aux["multipliers"]``
 (zeros if absent) and updated between iterations as λ <- max(0, λ - ρ g); the
-agents' footprint circles, plan-independent, in ``ev.aux["chance_agents"]``
-(computed here if absent).
+agents' footprint circles and covariance entries, plan-independent, in
+``ev.aux["chance_agents"]`` / ``ev.aux["chance_cov"]`` (computed here if absent).
 """
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ class ChanceTerm(CostTerm):
         c = self.cfg
         g = chance_margins(ev.ego_pos, p.means, p.covs, p.probs, s.mask, c.epsilon, c.r_safe,
                            ego_heading=ev.states[:, 1:, 2], circles=c.circles, length=c.length,
-                           width=c.width, agents=ev.aux.get("chance_agents"))
+                           width=c.width, agents=ev.aux.get("chance_agents"), cov=ev.aux.get("chance_cov"))
         lam = ev.aux.get("multipliers")
         if lam is None:
             lam = torch.zeros_like(g)

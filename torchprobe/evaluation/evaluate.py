@@ -53,7 +53,7 @@ from typing import Any, Iterator, Optional, Sequence
 
 import yaml
 
-from ..config import ConfigError, PlannerConfig, to_dict
+from ..config import ConfigError, PlannerConfig, safe_load, to_dict
 from ..runner.config import LoopConfig
 from .config import EXECUTION_FIELDS, EvalConfig, config_differences, fields_absent, load_eval_config
 from .store import ResultStore, episode_key
@@ -359,15 +359,16 @@ def prepare_folder(cfg: EvalConfig, folder: Path, resume: bool = True) -> None:
     if saved_path.exists():
         if not resume:
             raise ConfigError(f"run folder {folder} exists; resume it, or choose another folder")
+        raw = safe_load(saved_path.read_text(encoding="utf-8")) or {}  # read once: loaded, and checked for absent fields
         try:
-            saved = load_eval_config(saved_path)
+            if not isinstance(raw, dict):
+                raise ConfigError(f"expected a mapping at the top level, got {type(raw).__name__}")
+            saved = load_eval_config(raw)
         except ConfigError as e:
             raise ConfigError(f"{saved_path} cannot be loaded with this version of torchprobe ({e}); "
                               f"start a new run folder") from None
         diff = config_differences(saved, cfg)
-        with open(saved_path, encoding="utf-8") as fh:
-            absent = fields_absent(yaml.safe_load(fh), cfg)
-        diff += [(k, "absent (written by an older torchprobe)", v) for k, v in absent]
+        diff += [(k, "absent (written by an older torchprobe)", v) for k, v in fields_absent(raw, cfg)]
         if diff:
             lines = "\n".join(f"  {k}: saved {a!r}, now {b!r}" for k, a, b in diff)
             raise ConfigError(f"run folder {folder} was started with a different config, so its results "

@@ -214,7 +214,7 @@ class Planner:
             self._compiled = torch.compile(step, dynamic=False)
         return self._compiled
 
-    def _chance_margins(self, rows: PreparedScene, u: Tensor, agents=None) -> Tensor:
+    def _chance_margins(self, rows: PreparedScene, u: Tensor, aux: dict) -> Tensor:
         from ..chance import chance_margins
         from ..dynamics import rollout
 
@@ -223,7 +223,7 @@ class Planner:
         c = self.cfg.chance
         return chance_margins(states[..., :2], p.means, p.covs, p.probs, rows.mask, c.epsilon, c.r_safe,
                               ego_heading=states[..., 2], circles=c.circles, length=c.length,
-                              width=c.width, agents=agents)
+                              width=c.width, agents=aux.get("chance_agents"), cov=aux.get("chance_cov"))
 
     def _solve(self, rows: PreparedScene, u0: Tensor, bounds: Tensor):
         """Adam on z for every row; returns best controls (R, T, 2), best objective (R,),
@@ -241,11 +241,13 @@ class Planner:
         iters = torch.zeros(R, dtype=torch.long, device=z.device)
         aux: dict = {}
         chance = cfg.name == "cc_mpc"
-        if chance and cfg.chance.circles > 1:
-            from ..chance import agent_circles
+        if chance:  # what the chance constraints read of the agents does not depend on the plan: once per solve
+            from ..chance import agent_circles, covariance_entries
 
-            c = cfg.chance  # the agents' footprint circles do not depend on the plan: once per solve
-            aux["chance_agents"] = agent_circles(rows.prediction.means, c.circles, c.length, c.width, c.r_safe)
+            c = cfg.chance
+            aux["chance_cov"] = covariance_entries(rows.prediction.covs)
+            if c.circles > 1:
+                aux["chance_agents"] = agent_circles(rows.prediction.means, c.circles, c.length, c.width, c.r_safe)
         history = []
         step_fn = self._compiled_step() if cfg.compile else self._eager_step
         ch = centre_half(bounds)  # once, not per iteration
@@ -269,7 +271,7 @@ class Planner:
                 v = torch.where(act, v_new, v)
                 z = torch.where(act, z_new, z)
                 if chance and (it + 1) % cfg.chance.multiplier_every == 0:
-                    g_c = self._chance_margins(rows, u, aux.get("chance_agents"))
+                    g_c = self._chance_margins(rows, u, aux)
                     lam = aux.get("multipliers", torch.zeros_like(g_c))
                     aux["multipliers"] = torch.relu(lam - cfg.chance.penalty * g_c)
                     # the objective changed: restart best-iterate tracking under it
