@@ -8,7 +8,7 @@ episodes: 200
 first_seed: 0
 planners: [cc_mpc, no_probing, probing]
 loop: {}                 # predictor (glk_speed), belief, reference: torchprobe/runner/config.py
-max_steps: null          # the scene's own duration (15 s)
+max_steps: null          # the scene's own duration (25 s)
 batch_size: 25           # episodes of one planner per batched planner call
 workers: 0               # one process per CPU core
 backend: local

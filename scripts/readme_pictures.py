@@ -4,7 +4,7 @@ closed loop, probing planner, seed 0, the shipped defaults (as tests/runner/test
     .venv/bin/python scripts/readme_pictures.py [--out docs/images]
 
 Writes trajectory_<scene>.png per scene, phi2_scenes.png (φ̂₂ over time, A.1 A.2 B.2) and
-A1_probing.gif (the rendered A.1 episode). About a minute on two cores.
+A1_probing.gif / A2_probing.gif (the rendered episodes). About a minute on two cores.
 """
 from __future__ import annotations
 
@@ -26,14 +26,15 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     cfg = PlannerConfig(name="probing", guesses=("warm", "coast"))
     # one batch, rendered (an episode's result does not depend on its batch), for A.1's GIF
-    results = run_episodes(SCENES, cfg, seeds=[0] * len(SCENES), max_steps=150, loop=LoopConfig(), record=True,
+    results = run_episodes(SCENES, cfg, seeds=[0] * len(SCENES), max_steps=250, loop=LoopConfig(), record=True,
                            render=True)
     by = dict(zip(SCENES, results))
     for scene, r in by.items():
         figures.save(figures.trajectory_plot(r), out / f"trajectory_{scene.replace('.', '')}.png")
         print(scene, "merged ahead of", r.merged_ahead_of, "behind", r.merged_behind, "at", r.time_to_merge, "s")
     figures.save(figures.phi2_figure([by["A.1"], by["A.2"], by["B.2"]]), out / "phi2_scenes.png")
-    write_gif(by["A.1"].trajectory["frames"], out / "A1_probing.gif", fps=10.0)
+    for scene in ("A.1", "A.2"):
+        write_gif(by[scene].trajectory["frames"], out / f"{scene.replace('.', '')}_probing.gif", fps=10.0)
 
 
 if __name__ == "__main__":

@@ -118,7 +118,8 @@ def test_truncates_on_integer_step_count():
         if term or trunc:
             break
     assert (k, trunc, term) == (130, True, False)
-    assert make_env("A.1").unwrapped.scene.duration_steps == 150
+    assert make_env("A.1").unwrapped.scene.duration_steps == 250  # the A scenes last 25 s
+    assert make_env("B.1").unwrapped.scene.duration_steps == 150
 
 
 def test_terminates_on_ego_crash():

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-from torchprobe.config import BeliefConfig, ObjectiveConfig, PlannerConfig
+from torchprobe.config import BeliefConfig, ConfigError, ObjectiveConfig, PlannerConfig
 from torchprobe.planner import Planner, braking_plan
-from torchprobe.runner import ClosedLoop, ReferenceConfig, gap_references, lane_reference, run_episodes
+from torchprobe.runner import ClosedLoop, ReferenceConfig, gap_references, gap_slots, lane_reference, run_episodes
 from torchprobe.runner.belief_update import update_belief
 from torchprobe.types import AgentReference, GaussianMixture, ParticleBelief
 
@@ -214,6 +214,32 @@ def test_gap_candidates():
     far_ref, valid = gap_references(state0, far, mask, 25, 0.1, 4.0, rc, 6.0, origin_y=0.0)
     assert valid[0, :3].all() and (far_ref[..., 3] >= 0).all() and (far_ref[..., 3] <= rc.max_speed).all()
     assert (far_ref[..., 1:, 0] >= far_ref[..., :-1, 0]).all() and (far_ref[..., 2].abs() < 1e-6).all()
+
+
+def test_probing_candidates_nose_in_where_the_ego_is():
+    # ego beside the gap between agents 1 and 2 of three; row 0 probing, row 1 not
+    state0 = torch.tensor([[71.0, 0.0, 0.0, 6.0]] * 2, dtype=torch.float64)
+    agents = torch.tensor([[[50.0, 4.0, 0.0, 6.0], [64.0, 4.0, 0.0, 5.0], [78.0, 4.0, 0.0, 6.0]]] * 2,
+                          dtype=torch.float64)
+    mask = torch.ones(2, 3, dtype=torch.bool)
+    rc = ReferenceConfig(probe_lateral=0.6)
+    ref, valid = gap_references(state0, agents, mask, 25, 0.1, 4.0, rc, 6.0, origin_y=0.0,
+                                probing=torch.tensor([True, False]))
+    alone = gap_references(state0[1:], agents[1:], mask[1:], 25, 0.1, 4.0, rc, 6.0, origin_y=0.0)[0]
+    assert torch.equal(ref[1:], alone)  # the non-probing row is the plain gap reference
+    slots, _ = gap_slots(agents[:1], mask[:1], 4.0, 25, 0.1, rc)
+    v_slot = (slots[0, :3, 1:] - slots[0, :3, :-1]) / 0.1
+    # while probing: no pursuit (each candidate at its slot's own speed, none braking
+    # for the gaps behind), and every one aims 0.6 of the way to the target lane
+    assert torch.allclose(ref[0, :3, :-1, 3], v_slot)
+    # (over the distance the plain reference covers in lateral_time: the candidate whose
+    # slot moves at 6 m/s, behind agent 0, gets there at the horizon's end, the slower ones not yet)
+    assert torch.allclose(ref[0, 0, -1, 1], torch.tensor(0.6 * 4.0, dtype=torch.float64))
+    assert (ref[0, :3, :, 1] <= 0.6 * 4.0 + 1e-9).all() and (ref[0, 1:3, -1, 1] > 2.0).all()
+    # not probing, the candidate behind the last vehicle slows down and keeps to its lane
+    assert (ref[1, 0, :-1, 3] < 6.0 - 1.0).all() and torch.allclose(ref[1, 0, :, 1], torch.zeros(26, dtype=torch.float64))
+    with pytest.raises(ConfigError, match="probe_lateral"):
+        ReferenceConfig(probe_lateral=1.5)
 
 
 def test_belief_favours_the_particle_that_explains_the_motion():

@@ -3,8 +3,9 @@
 All five scenes run once, together in one batch (probing planner, the shipped
 defaults, seed 0; each episode ends 2 s after the merge). What is checked is
 what the paper reports: who the ego merged in front of, the belief's ranking of
-φ₂, no collision. Two outcomes are not reproduced yet; they are strict xfails,
-so the day they start to hold the suite says so (see the README's Scenarios).
+φ₂, no collision. One outcome is not reproduced yet, B.2's detection of the
+switch; it is a strict xfail, so the day it starts to hold the suite says so
+(see the README's Scenarios).
 """
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ SCENES = ["A.1", "A.2", "A.3", "B.1", "B.2"]
 @pytest.fixture(scope="module")
 def outcome():
     cfg = PlannerConfig(name="probing", guesses=("warm", "coast"))
-    results = run_episodes(SCENES, cfg, seeds=[0] * len(SCENES), max_steps=150, loop=LoopConfig(), record=False)
+    results = run_episodes(SCENES, cfg, seeds=[0] * len(SCENES), max_steps=250, loop=LoopConfig(), record=False)
     return dict(zip(SCENES, results))
 
 
@@ -32,7 +33,8 @@ def test_a1_belief_finds_the_defensive_trailing_vehicle(outcome):
     r = outcome["A.1"]
     assert r.agent_defensive.tolist() == [True, False, False]
     assert r.phi2_ranking[0] == 0  # the belief ranks its safety weight highest
-    assert r.phi_mean[:, 0, 1].max() > r.phi_mean[0, 0, 1] + 0.25  # learnt from its yielding, not the prior
+    # learnt from its yielding (the prior's std on φ₂ is 0.2), not the prior
+    assert r.phi_mean[:, 0, 1].max() > r.phi_mean[0, 0, 1] + 0.2
     assert r.phi_mean[-1, 0, 1] > r.phi_mean[0, 0, 1] + 0.1  # and kept it once the ego is in front
 
 
@@ -59,17 +61,17 @@ def test_b_scenes_merge_safely(outcome):
     assert r.merged_ahead_of == 0 and r.time_to_merge < 7.0
 
 
-@pytest.mark.xfail(strict=True, reason="not reproduced: A.2 plays out as A.3 (behind the trailing vehicle): "
-                   "vehicle 2 reacts only to what is ahead of it and the ego never gets ahead of it; that gap's "
-                   "candidate cuts in beside vehicle 2 and scores worst (README, Scenarios)")
 def test_a2_merges_ahead_of_the_defensive_middle_vehicle(outcome):
     r = outcome["A.2"]
-    assert r.merged_ahead_of == 1 and r.phi2_ranking[0] == 1
+    assert r.agent_defensive.tolist() == [False, True, False]
+    assert r.merged_ahead_of == 1 and r.merged_behind == 2
+    assert r.phi2_ranking[0] == 1  # the belief ranks the middle driver's safety weight highest
+    assert r.phi_mean[-1, 1, 1] > r.phi_mean[0, 1, 1] + 0.1  # learnt from its yielding
 
 
 @pytest.mark.xfail(strict=True, reason="not reproduced: in B.2 vehicle 1's φ̂₂ does not drop within 1 s of "
-                   "its switch at 7 s: the ego has merged 10 m in front of it by then, where both behaviours "
-                   "drive alike (5.60 vs 5.25 m/s 1 s later; every φ puts p̂ >= 0.98 on holding; README, Scenarios)")
+                   "its switch at 7 s: the ego has merged 10.8 m in front of it by then, where both behaviours "
+                   "drive alike (5.60 vs 5.20 m/s 1 s later; φ̂₂ stays at 0.58; README, Scenarios)")
 def test_b2_belief_detects_the_switch():
     cfg = PlannerConfig(name="probing", guesses=("warm", "coast"))
     r = run_episodes("B.2", cfg, seeds=[0], max_steps=90, loop=LoopConfig(settle_time=None), record=False)[0]

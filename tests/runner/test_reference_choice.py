@@ -22,3 +22,16 @@ def test_candidate_costs_by_hand():
     masked = candidate_costs(two, torch.tensor([6.0, 6.0], dtype=torch.float64), torch.tensor([2, 2]), cfg,
                              switching=torch.tensor([True, False]))
     assert torch.allclose(masked[0], cost[0]) and torch.allclose(masked[1], first[0])
+
+
+def test_no_switch_price_after_a_probing_choice():
+    # the runner hands previous = -1 for rows whose last choice was made while probing
+    # (the candidates coincide then, so that choice commits to nothing)
+    T = 5
+    t = torch.arange(T + 1, dtype=torch.float64) * 0.1
+    ref = torch.stack([torch.stack([6.0 * t] + [torch.zeros_like(t)] * 3, -1)] * 3)[None]
+    cfg = ReferenceConfig(progress_weight=0.0, switch_cost=15.0)
+    dist = torch.tensor([3.6], dtype=torch.float64)
+    assert torch.equal(candidate_costs(ref, dist, torch.tensor([-1]), cfg), torch.zeros(1, 3, dtype=torch.float64))
+    assert torch.equal(candidate_costs(ref, dist, torch.tensor([1]), cfg),
+                       torch.tensor([[15.0, 0.0, 15.0]], dtype=torch.float64))

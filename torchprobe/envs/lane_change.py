@@ -185,22 +185,31 @@ class LaneChangeConfig(SceneConfigMixin):
 
 _THREE = dict(num_agents=3, agent_x=(50.0, 64.0, 78.0), agent_speed=(6.0, 6.0, 6.0))
 _TWO = dict(num_agents=2, agent_x=(50.0, 64.0), agent_speed=(6.0, 6.0))
+# The A scenes: the ego starts beside the front gap (between the middle and the
+# leading vehicle), as B's ego does beside its only gap, so that it probes the
+# middle driver first, then drops back to the trailing one, then behind it: the
+# paper's three outcomes in turn (A.2, A.1, A.3). Beside the gap in front of the
+# trailing vehicle (x 57, until this release) A.2 played out as A.3: the middle
+# driver reacts only to what is ahead of it, and the ego never got there.
+# 25 s: A.3's ego falls back past both drivers (about 30 m) and merges at 18 s.
+_A = dict(_THREE, ego_x=71.0, duration=25.0)
 
 #: A.1: the trailing agent (0) is defensive, the others aggressive.
-LANE_CHANGE_A1 = LaneChangeConfig(**_THREE, agent_phi=(PHI_DEFENSIVE, PHI_AGGRESSIVE, PHI_AGGRESSIVE))
+LANE_CHANGE_A1 = LaneChangeConfig(**_A, agent_phi=(PHI_DEFENSIVE, PHI_AGGRESSIVE, PHI_AGGRESSIVE))
 #: A.2: the middle agent (1) is defensive.
-LANE_CHANGE_A2 = LaneChangeConfig(**_THREE, agent_phi=(PHI_AGGRESSIVE, PHI_DEFENSIVE, PHI_AGGRESSIVE))
+LANE_CHANGE_A2 = LaneChangeConfig(**_A, agent_phi=(PHI_AGGRESSIVE, PHI_DEFENSIVE, PHI_AGGRESSIVE))
 #: A.3: all aggressive.
-LANE_CHANGE_A3 = LaneChangeConfig(**_THREE, agent_phi=(PHI_AGGRESSIVE,) * 3)
+LANE_CHANGE_A3 = LaneChangeConfig(**_A, agent_phi=(PHI_AGGRESSIVE,) * 3)
 #: B.1: N = 2, agent 0 (trailing) defensive, aggressive from step 20 (t = 2 s).
 LANE_CHANGE_B1 = LaneChangeConfig(**_TWO, agent_phi=(PHI_DEFENSIVE, PHI_AGGRESSIVE),
                                   switch=BehaviourSwitch(agent=0, step=20, phi=PHI_AGGRESSIVE))
 #: B.2: as B.1 with the switch at step 70 (t = 7 s).
 LANE_CHANGE_B2 = LaneChangeConfig(**_TWO, agent_phi=(PHI_DEFENSIVE, PHI_AGGRESSIVE),
                                   switch=BehaviourSwitch(agent=0, step=70, phi=PHI_AGGRESSIVE))
-#: Monte Carlo: the A geometry jittered, each agent defensive with probability 0.5
-#: and its φ drawn around the paper's means; ``agent_phi`` is ignored (redrawn).
-LANE_CHANGE_MC = LaneChangeConfig(**_THREE, agent_phi=(PHI_AGGRESSIVE,) * 3, randomization=Randomization())
+#: Monte Carlo: the A geometry jittered (the ego beside the front gap, 25 s), each
+#: agent defensive with probability 0.5 and its φ drawn around the paper's means;
+#: ``agent_phi`` is ignored (redrawn).
+LANE_CHANGE_MC = LaneChangeConfig(**_A, agent_phi=(PHI_AGGRESSIVE,) * 3, randomization=Randomization())
 
 #: Preset scenes by canonical name.
 SCENES: dict[str, LaneChangeConfig] = {

@@ -49,7 +49,7 @@ from .belief_update import (agent_reference, belief_mode_probs, executed_ego_pat
                             update_belief)
 from .metrics import EpisodeResult, episode_metrics
 from .config import LoopConfig
-from .reference import ReferenceConfig, build_reference, candidate_costs
+from .reference import UNUSED_CANDIDATE_COST, ReferenceConfig, build_reference, candidate_costs, gap_slots
 from .route import route_reference
 
 Tensor = torch.Tensor
@@ -345,14 +345,14 @@ class ClosedLoop:
         agents_ref = agent_reference(obs, v_bar, T, dt)
         current = torch.where(obs.agent_mask[..., None], obs.current, torch.zeros_like(obs.current))
         rc = self.reference_cfg
-        # before commit_time the ego probes: every gap candidate noses in, switching is free
+        # before commit_time the ego probes: every gap candidate noses in where the ego
+        # is (runner/reference.py), switching is free
         probing = torch.tensor([ep.steps * dt < rc.commit_time for ep in eps], device=self.device)
-        align = torch.where(probing, torch.tensor(math.inf, **kw), torch.tensor(rc.align_distance, **kw))
         if self._routes is not None:
             reference = route_reference(obs.ego, self._routes, T, dt, speed, rc.route_speeds, rc.route_accel)
         else:
             reference = build_reference(obs.ego, current, obs.agent_mask, T, dt, lane_y, speed, rc,
-                                        origin_y if rc.hold == "origin" else None, align)
+                                        origin_y if rc.hold == "origin" else None, probing=probing)
         ego = EgoState(obs.ego)
 
         predicted = mixture  # the next step's belief update weighs the predictor's own p_k
@@ -362,6 +362,14 @@ class ClosedLoop:
         cand_cost = None
         if reference.dim() == 4 and (rc.progress_weight > 0 or rc.switch_cost > 0):
             cand_cost = candidate_costs(reference, speed * (T * dt), self._chosen, rc, switching=~probing)
+        if reference.dim() == 4 and self._routes is None:
+            # the copies of candidate 0 that fill the slots of missing gaps are priced
+            # out: an exact tie with it is broken by rounding, which differs with the
+            # batch (measured: A.1 alone chose a copy at one step, in a batch not)
+            valid = gap_slots(current, obs.agent_mask, lane_y, T, dt, rc)[1]
+            shut = torch.where(valid, 0.0, UNUSED_CANDIDATE_COST).to(**kw)
+            shut[:, 0] = 0.0  # candidate 0 itself (with nobody at all, the plain reference)
+            cand_cost = shut if cand_cost is None else cand_cost + shut
         extra = {} if cand_cost is None else {"candidate_cost": cand_cost}
         result: PlanResult = self.planner.plan(ego, reference, mixture, self._belief, agents_ref,
                                                warm_start=self._warm, **extra)
@@ -420,7 +428,9 @@ class ClosedLoop:
         self._lap("sim_s", tick)
 
         self._warm = shift_controls(controls)
-        self._chosen = chosen_t
+        # a choice among the coinciding probing candidates commits to nothing: -1
+        # (none), so the first committed step is free to pick any gap
+        self._chosen = torch.where(probing.to(chosen_t.device), torch.full_like(chosen_t, -1), chosen_t)
         self._prev_pred = predicted
         self._prev_agents = agents_ref
         self._prev_path = states[:, 1:, :2]

@@ -17,7 +17,8 @@ planner (``reference (B, C, T+1, 4)``), which keeps the best:
 
 (n real vehicles in the target lane, sorted by x; C = N + 1 for N agent slots,
 candidates beyond n + 1 are copies of candidate 0, so that padding changes
-nothing: an exact tie that the planner resolves to the lower index).
+nothing; the runner prices them out of the choice with ``UNUSED_CANDIDATE_COST``
+rather than leave an exact tie to rounding).
 
 Each slot moves with its vehicles at constant velocity. A candidate's x
 pursues its slot from the ego's x: speed along x = the slot's speed plus
@@ -33,11 +34,22 @@ Laterally, a candidate aims at the target lane only where it is aligned with
 its slot: the lateral goal blends from ``origin_y`` (the lane the ego comes
 from) at a misalignment of ``align_distance`` or more to ``lane_y`` at none, so
 a candidate whose gap is far ahead or behind first drives there in its own
-lane (from ``commit_time`` after the start of the episode; before that no
-candidate keeps to its own lane, so the ego first tries the gap it starts
-next to). y eases from the ego's y onto that goal over the distance the plain
+lane. y eases from the ego's y onto that goal over the distance the plain
 reference covers in ``lateral_time`` (the aligned plain-speed candidate is
 exactly the plain reference; one that slows down stretches its lane change).
+
+Probing (the first ``commit_time`` of an episode, rows flagged ``probing``):
+every candidate noses in where the ego is, ``probe_lateral`` of the way to the
+target lane (0.5: the body's centre on the lane line), and moves with its
+slot's speed without pursuing it. So the ego first shows itself to the driver
+beside it and sees whether that one yields, before any candidate drops back
+to a gap behind or drives on to one ahead. Why (measured, scenes A.1-A.3 with
+the ego beside the front gap): pursuing from the first step, the candidates
+for the gaps behind asked for 3 m/s at once and the ego braked from 6 to
+2.5 m/s within 1 s, before the defensive driver beside it had reacted; with a
+whole lane change during a 4 s probe (and no price on progress), the ego sat
+in the gap in front of an aggressive driver by the end of the probe and was
+hit when it gave up.
 
 Shapes: B scenes, N agent slots, T horizon steps, C candidates.
 """
@@ -52,6 +64,10 @@ from ..config import ConfigError
 
 Tensor = torch.Tensor
 
+#: Selection cost the runner adds to the copies of candidate 0 that stand in for
+#: missing gaps (finite: the planner rejects non-finite candidate costs).
+UNUSED_CANDIDATE_COST = 1e6
+
 
 @dataclass(frozen=True)
 class ReferenceConfig:
@@ -63,12 +79,21 @@ class ReferenceConfig:
     approach_time: float = 2.0  # [s] time constant of a candidate's pursuit of its slot
     approach_speed: float = 3.0  # [m/s] largest speed correction of that pursuit (relative to the slot)
     align_distance: float = 7.0  # [m] misalignment with its slot from which a candidate keeps to its own lane
-    # [s] for this long from the start of an episode no candidate keeps to its own lane
-    # (align_distance = inf): the ego first tries the gap it starts next to (see the
-    # runner's report: without it the ego never noses into a gap that another
-    # candidate could reach in its own lane; with gating never on, it deadlocks
-    # half-way into a gap whose trailing driver does not yield)
-    commit_time: float = 4.0
+    # [s] probing period from the start of an episode (module docstring): without it
+    # the ego never noses into a gap that another candidate could reach in its own
+    # lane. 2.5 s (seed 0, probing planner, the five scenes): at 2.0 the ego gave
+    # up on A.2's yielding driver before its yield showed (merged behind the last
+    # vehicle); at 3.0 the same merges as at 2.5, but B.2's at 7.2 s, after the
+    # switch of its driver at 7 s (6.9 s at 2.5)
+    commit_time: float = 2.5
+    # [-] how far towards the target lane every candidate noses in while probing:
+    # 0 stays in the own lane, 0.5 puts the body's centre on the lane line, 1 is a
+    # whole lane change. 0.6 (seed 0, probing, the five scenes): at 1 the same
+    # merges, but A.1's ego came within 2.8 m of a driver, centre to centre (closer
+    # than alongside in the next lane; 3.1 m at 0.6); at 0.5 B.2 merged at 7.1 s,
+    # after its switch (6.9 s at 0.6); at 0.4 A.2's middle driver yielded too
+    # little to be read and the ego merged behind the last vehicle
+    probe_lateral: float = 0.6
     # lateral goal of a misaligned candidate: the lane the ego came from, or where it is now
     hold: Literal["origin", "current"] = "origin"
     # offer the slot ahead of the leading vehicle (candidate n). Off by default: it
@@ -86,15 +111,26 @@ class ReferenceConfig:
     # equally well, so without a price on the progress a gap gives up, a gap far
     # behind (slow down, nobody behind it) always looks safest; and without a price
     # on switching, the choice flips with every small change of the costs.
-    progress_weight: float = 0.0  # [cost / m] per metre the candidate ends behind the plain reference
-    # [cost] for choosing another candidate than at the last step, from commit_time
-    # on (before it the ego is probing and changes its mind freely). 50: in the
+    # [cost / m] per metre the candidate ends behind the plain reference. 5 (seed 0,
+    # the five scenes): at 0, 2 and 3, A.1 and A.2 merged behind the last vehicle;
+    # A.2's ego, beside a driver that had yielded 1.3 m/s and a gap opened to 4-5 m
+    # bumper to bumper, still dropped back (its own-lane candidate tracks its own
+    # reference as well and is safer)
+    progress_weight: float = 5.0
+    # [cost] for choosing another candidate than at the last committed step, from
+    # commit_time on (while probing the candidates coincide, so that choice is no
+    # commitment: the first step after it is free too). 50: in the
     # Monte Carlo lane change the probing ego flip-flopped between the gap ahead and
     # the one behind until time ran out (seed 82: 4 s towards one, then braking for
     # the other); at 50, 8 of its 10 such failures merge, and 40 other seeds are
-    # unchanged. Priced from the start instead, it locked in the first step's
-    # choice (A.1 dropped behind the defensive driver).
-    switch_cost: float = 50.0
+    # unchanged (with the probing period of 4 s, before this release). Priced from
+    # the start instead, it locked in the first step's choice (A.1 dropped behind
+    # the defensive driver). 15 since the ego starts beside the front gap: at 50,
+    # A.1's ego, once it had given up on the middle driver and was falling back
+    # behind the last one, kept to that when the trailing driver yielded (merged
+    # behind it at 18.9 s); at 15 and at 0 it took that gap (12.4 s; both measured
+    # with probe_lateral 0.5)
+    switch_cost: float = 15.0
     # intersection scenes: one candidate per target speed, as fractions of the route speed
     # (go through / slow down / stop: cross before or after the others, see runner/route.py)
     route_speeds: tuple[float, ...] = (1.0, 0.5, 0.0)
@@ -104,6 +140,8 @@ class ReferenceConfig:
         for name in ("progress_weight", "switch_cost"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"reference.{name}: expected a value >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.probe_lateral <= 1.0:
+            raise ConfigError(f"reference.probe_lateral: expected a fraction in [0, 1], got {self.probe_lateral}")
         for name in ("lateral_time", "approach_time", "approach_speed", "align_distance", "slot_spacing",
                      "max_speed", "lane_tolerance", "route_accel"):
             if not getattr(self, name) > 0:
@@ -205,7 +243,8 @@ def gap_slots(agents: Tensor, agent_mask: Tensor, lane_y: Tensor | float, horizo
 def gap_references(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon: int, dt: float,
                    lane_y: Tensor | float, cfg: ReferenceConfig, speed: Tensor | float,
                    origin_y: Tensor | float | None = None,
-                   align_distance: Tensor | float | None = None) -> tuple[Tensor, Tensor]:
+                   align_distance: Tensor | float | None = None,
+                   probing: Tensor | bool = False) -> tuple[Tensor, Tensor]:
     """Candidate references (B, C, T+1, 4), one per gap (see the module docstring),
     and valid (B, C). Invalid candidates (fewer vehicles than slots) repeat
     candidate 0 (with no vehicle at all: the plain :func:`lane_reference` at
@@ -219,6 +258,7 @@ def gap_references(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon: 
         speed: the plain reference's speed (sets the lane-change distance).
         align_distance: float or (B,) [m], overrides ``cfg.align_distance`` (inf: no
             candidate keeps to its own lane).
+        probing: bool or (B,) bool, rows in the probing period (module docstring).
     """
     B = state0.shape[0]
     kw = dict(dtype=state0.dtype, device=state0.device)
@@ -226,11 +266,13 @@ def gap_references(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon: 
     slots, valid = gap_slots(agents.to(**kw), agent_mask, lane_y, horizon, dt, cfg)
     C = slots.shape[1]
     x0 = state0[:, None, 0].expand(B, C)
-    # pursuit of the slot, forwards only (see the module docstring)
+    probe = torch.as_tensor(probing, device=state0.device).expand(B)[:, None]  # (B, 1)
+    # pursuit of the slot, forwards only (see the module docstring); none while probing
     xs, vs = [x0], []
     for k in range(horizon):
         v_slot = (slots[..., k + 1] - slots[..., k]) / dt
         corr = ((slots[..., k] - xs[-1]) / cfg.approach_time).clamp(-cfg.approach_speed, cfg.approach_speed)
+        corr = torch.where(probe, torch.zeros_like(corr), corr)
         v = (v_slot + corr).clamp(0.0, cfg.max_speed)
         vs.append(v)
         xs.append(xs[-1] + v * dt)
@@ -241,6 +283,7 @@ def gap_references(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon: 
     origin = y0 if origin_y is None else torch.as_tensor(origin_y, **kw).expand(B)[:, None, None]
     align = torch.as_tensor(cfg.align_distance if align_distance is None else align_distance, **kw)
     aligned = (1.0 - (slots - x).abs() / align.expand(B)[:, None, None]).clamp(0.0, 1.0)
+    aligned = torch.where(probe[..., None], torch.full_like(aligned, cfg.probe_lateral), aligned)
     goal = origin + (lane_y - origin) * aligned
     dist = (torch.as_tensor(speed, **kw).expand(B) * cfg.lateral_time).clamp_min(1.0)[:, None, None]
     s = ((x - x0[..., None]) / dist).clamp(0.0, 1.0)
@@ -256,13 +299,15 @@ def gap_references(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon: 
 
 def build_reference(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon: int, dt: float,
                     lane_y: Tensor | float, speed: Tensor | float, cfg: ReferenceConfig,
-                    origin_y: Tensor | float | None = None, align_distance: Tensor | float | None = None) -> Tensor:
+                    origin_y: Tensor | float | None = None, align_distance: Tensor | float | None = None,
+                    probing: Tensor | bool = False) -> Tensor:
     """The reference the runner hands to the planner: (B, T+1, 4) with
     ``candidates: lane``, else (B, N + 1, T+1, 4) gap candidates (with no agent
     slots at all, the plain reference)."""
     if cfg.candidates == "lane" or agents.shape[1] == 0:
         return lane_reference(state0, horizon, dt, speed, lane_y, cfg.lateral_time)
-    return gap_references(state0, agents, agent_mask, horizon, dt, lane_y, cfg, speed, origin_y, align_distance)[0]
+    return gap_references(state0, agents, agent_mask, horizon, dt, lane_y, cfg, speed, origin_y, align_distance,
+                          probing)[0]
 
 
 def candidate_costs(reference: Tensor, plain_distance: Tensor, previous: Optional[Tensor],
@@ -271,7 +316,7 @@ def candidate_costs(reference: Tensor, plain_distance: Tensor, previous: Optiona
     candidate's reference falls short, over the horizon, of ``plain_distance (B,)``
     (what the plain reference at the desired speed covers), plus ``switch_cost``
     for every candidate other than ``previous (B,)`` (the index chosen at the
-    last step; None at the first step).
+    last committed step; None or -1: none, nothing is priced).
 
     Args:
         reference: (B, C, T+1, 4) candidates (each starts at the ego).
@@ -282,7 +327,8 @@ def candidate_costs(reference: Tensor, plain_distance: Tensor, previous: Optiona
     cost = cfg.progress_weight * lost
     if previous is not None and cfg.switch_cost > 0:
         C = reference.shape[1]
-        other = torch.arange(C, device=reference.device)[None] != previous.to(reference.device)[:, None]
+        prev = previous.to(reference.device)[:, None]
+        other = (torch.arange(C, device=reference.device)[None] != prev) & (prev >= 0)
         if switching is not None:  # (B,) bool: rows where switching is priced
             other = other & switching.to(reference.device)[:, None]
         cost = cost + cfg.switch_cost * other.to(cost.dtype)
