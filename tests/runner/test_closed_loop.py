@@ -96,13 +96,22 @@ def assert_close(a, b, path="result"):
 
 
 def test_batch_equals_single_runs(probing_batch):
-    # A.1 (N = 3) is bit-identical alone and in the batch; B.1 (N = 2) is padded to
-    # N = 3 in the batch, which changes the order of float32 reductions over agents
-    # inside the planner, so it agrees to rounding (and takes the same decisions)
+    # A.1 (N = 3) is bit-identical alone and in the batch, and so is B.1 (N = 2) in a
+    # batch of its own agent count
     (a1,) = run("probing", scenes=["A.1"], seeds=[0])
     assert comparable(a1) == comparable(probing_batch[0])
     (b1,) = run("probing", scenes=["B.1"], seeds=[1])
-    assert_close(comparable(b1), comparable(probing_batch[1]))
+    twice = run("probing", scenes=["B.1", "B.1"], seeds=[1, 1])
+    assert comparable(twice[0]) == comparable(b1) == comparable(twice[1])
+    # padded to N = 3 beside A.1, B.1's solves agree only to rounding (the float32
+    # reductions over agents run in another order), and where Adam's best iterate or
+    # the choice among the nearly coinciding probing candidates is a near-tie,
+    # rounding can flip it: measured, the first control 0.270 against 0.264 m/s², the
+    # ego 0.13 m/s apart after 1.5 s of nosing in. Close, not equal
+    pad = probing_batch[1]
+    assert b1.steps == pad.steps and b1.success == pad.success and b1.collision == pad.collision
+    assert np.abs(b1.trajectory["ego"] - pad.trajectory["ego"]).max(0)[:2].max() < 0.25
+    assert np.abs(b1.trajectory["ego"] - pad.trajectory["ego"])[:, 3].max() < 0.25
 
 
 def test_same_seeds_repeat_exactly(probing_batch):

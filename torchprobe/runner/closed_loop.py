@@ -49,7 +49,7 @@ from .belief_update import (agent_reference, belief_mode_probs, executed_ego_pat
                             update_belief)
 from .metrics import EpisodeResult, episode_metrics
 from .config import LoopConfig
-from .reference import UNUSED_CANDIDATE_COST, ReferenceConfig, build_reference, candidate_costs, gap_slots
+from .reference import ReferenceConfig, build_reference, candidate_costs, unused_candidate_costs
 from .route import route_reference
 
 Tensor = torch.Tensor
@@ -363,13 +363,8 @@ class ClosedLoop:
         if reference.dim() == 4 and (rc.progress_weight > 0 or rc.switch_cost > 0):
             cand_cost = candidate_costs(reference, speed * (T * dt), self._chosen, rc, switching=~probing)
         if reference.dim() == 4 and self._routes is None:
-            # the copies of candidate 0 that fill the slots of missing gaps are priced
-            # out: an exact tie with it is broken by rounding, which differs with the
-            # batch (measured: A.1 alone chose a copy at one step, in a batch not)
-            valid = gap_slots(current, obs.agent_mask, lane_y, T, dt, rc)[1]
-            shut = torch.where(valid, 0.0, UNUSED_CANDIDATE_COST).to(**kw)
-            shut[:, 0] = 0.0  # candidate 0 itself (with nobody at all, the plain reference)
-            cand_cost = shut if cand_cost is None else cand_cost + shut
+            shut = unused_candidate_costs(current, obs.agent_mask, lane_y, T, dt, rc)
+            cand_cost = shut.to(**kw) if cand_cost is None else cand_cost + shut.to(**kw)
         extra = {} if cand_cost is None else {"candidate_cost": cand_cost}
         result: PlanResult = self.planner.plan(ego, reference, mixture, self._belief, agents_ref,
                                                warm_start=self._warm, **extra)

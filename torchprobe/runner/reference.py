@@ -17,7 +17,7 @@ planner (``reference (B, C, T+1, 4)``), which keeps the best:
 
 (n real vehicles in the target lane, sorted by x; C = N + 1 for N agent slots,
 candidates beyond n + 1 are copies of candidate 0, so that padding changes
-nothing; the runner prices them out of the choice with ``UNUSED_CANDIDATE_COST``
+nothing; the runner prices them out of the choice, :func:`unused_candidate_costs`,
 rather than leave an exact tie to rounding).
 
 Each slot moves with its vehicles at constant velocity. A candidate's x
@@ -333,3 +333,21 @@ def candidate_costs(reference: Tensor, plain_distance: Tensor, previous: Optiona
             other = other & switching.to(reference.device)[:, None]
         cost = cost + cfg.switch_cost * other.to(cost.dtype)
     return cost
+
+
+def unused_candidate_costs(agents: Tensor, agent_mask: Tensor, lane_y: Tensor | float, horizon: int, dt: float,
+                           cfg: ReferenceConfig) -> Tensor:
+    """``UNUSED_CANDIDATE_COST`` (B, C) for the copies of candidate 0 that stand in for
+    missing gaps, 0 for the real candidates (and candidate 0 itself, which with
+    nobody at all is the plain reference). The runner adds it to the selection cost.
+
+    Why: an exact tie between a copy and candidate 0 is broken by float rounding,
+    and rounding differs with the batch: measured, A.1 alone chose a copy at one
+    step and in a batch not (the episodes then 1e-9 m apart, and the recorded
+    candidate index differed).
+
+    Args: agents (B, N, 4), agent_mask (B, N), as :func:`gap_slots`.
+    """
+    valid = gap_slots(agents, agent_mask, lane_y, horizon, dt, cfg)[1].clone()
+    valid[:, 0] = True
+    return torch.where(valid, 0.0, UNUSED_CANDIDATE_COST).to(agents.dtype)
