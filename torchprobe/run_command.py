@@ -48,7 +48,8 @@ class RunConfig:
     video_episodes: int = 1
     dashboard: bool = True
     # two initial guesses in closed loop: the warm start does most of the work (the same
-    # outcomes as four in A.1, A.2, A.3 and B.2 at seed 0, measured; half the rows per solve)
+    # outcomes as four in A.1, A.2, A.3 and B.2 at seed 0, measured, and again with the
+    # scenes of the release that reproduced A.2: the same merges in all five; half the rows)
     planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(guesses=("warm", "coast")))
     loop: LoopConfig = field(default_factory=LoopConfig)
 

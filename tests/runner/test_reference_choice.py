@@ -35,3 +35,17 @@ def test_no_switch_price_after_a_probing_choice():
     assert torch.equal(candidate_costs(ref, dist, torch.tensor([-1]), cfg), torch.zeros(1, 3, dtype=torch.float64))
     assert torch.equal(candidate_costs(ref, dist, torch.tensor([1]), cfg),
                        torch.tensor([[15.0, 0.0, 15.0]], dtype=torch.float64))
+
+
+def test_copies_of_candidate_0_are_priced_out():
+    from torchprobe.runner.reference import UNUSED_CANDIDATE_COST, unused_candidate_costs
+    # row 0: two vehicles in the target lane (y = 4) of three slots; row 1: none
+    agents = torch.tensor([[[50.0, 4.0, 0.0, 6.0], [64.0, 4.0, 0.0, 6.0], [0.0, 0.0, 0.0, 0.0]]] * 2,
+                          dtype=torch.float64)
+    mask = torch.tensor([[True, True, False], [False, False, False]])
+    cost = unused_candidate_costs(agents, mask, 4.0, 25, 0.1, ReferenceConfig())
+    u = UNUSED_CANDIDATE_COST
+    # behind the last and between the two are real; ahead of the leader is off by default
+    assert cost.tolist() == [[0.0, 0.0, u, u], [0.0, u, u, u]]
+    on = unused_candidate_costs(agents, mask, 4.0, 25, 0.1, ReferenceConfig(ahead_of_leader=True))
+    assert on[0].tolist() == [0.0, 0.0, 0.0, u]
