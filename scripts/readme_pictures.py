@@ -25,7 +25,7 @@ def main() -> None:
     out = Path(ap.parse_args().out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = PlannerConfig(name="probing", guesses=("warm", "coast"))
-    # one batch, rendered (an episode's result does not depend on its batch), for A.1's GIF
+    # one batch, as tests/runner/test_outcomes.py runs them, rendered for the GIFs
     results = run_episodes(SCENES, cfg, seeds=[0] * len(SCENES), max_steps=250, loop=LoopConfig(), record=True,
                            render=True)
     by = dict(zip(SCENES, results))

@@ -1,7 +1,8 @@
 """Candidate selection costs: progress given up and switching, by hand."""
 import torch
 
-from torchprobe.runner.reference import ReferenceConfig, candidate_costs
+from torchprobe.runner.reference import (UNUSED_CANDIDATE_COST, ReferenceConfig, candidate_costs, gap_references,
+                                         unused_candidate_costs)
 
 
 def test_candidate_costs_by_hand():
@@ -38,14 +39,17 @@ def test_no_switch_price_after_a_probing_choice():
 
 
 def test_copies_of_candidate_0_are_priced_out():
-    from torchprobe.runner.reference import UNUSED_CANDIDATE_COST, unused_candidate_costs
     # row 0: two vehicles in the target lane (y = 4) of three slots; row 1: none
     agents = torch.tensor([[[50.0, 4.0, 0.0, 6.0], [64.0, 4.0, 0.0, 6.0], [0.0, 0.0, 0.0, 0.0]]] * 2,
                           dtype=torch.float64)
     mask = torch.tensor([[True, True, False], [False, False, False]])
-    cost = unused_candidate_costs(agents, mask, 4.0, 25, 0.1, ReferenceConfig())
+    ego = torch.tensor([[57.0, 0.0, 0.0, 6.0]] * 2, dtype=torch.float64)
+
+    def priced(cfg):
+        valid = gap_references(ego, agents, mask, 25, 0.1, 4.0, cfg, 6.0, origin_y=0.0)[1]
+        return unused_candidate_costs(valid).tolist()
+
     u = UNUSED_CANDIDATE_COST
     # behind the last and between the two are real; ahead of the leader is off by default
-    assert cost.tolist() == [[0.0, 0.0, u, u], [0.0, u, u, u]]
-    on = unused_candidate_costs(agents, mask, 4.0, 25, 0.1, ReferenceConfig(ahead_of_leader=True))
-    assert on[0].tolist() == [0.0, 0.0, 0.0, u]
+    assert priced(ReferenceConfig()) == [[0.0, 0.0, u, u], [0.0, u, u, u]]
+    assert priced(ReferenceConfig(ahead_of_leader=True))[0] == [0.0, 0.0, 0.0, u]

@@ -348,11 +348,12 @@ class ClosedLoop:
         # before commit_time the ego probes: every gap candidate noses in where the ego
         # is (runner/reference.py), switching is free
         probing = torch.tensor([ep.steps * dt < rc.commit_time for ep in eps], device=self.device)
+        valid = None  # (B, C) which gap candidates are real (lane-change scenes)
         if self._routes is not None:
             reference = route_reference(obs.ego, self._routes, T, dt, speed, rc.route_speeds, rc.route_accel)
         else:
-            reference = build_reference(obs.ego, current, obs.agent_mask, T, dt, lane_y, speed, rc,
-                                        origin_y if rc.hold == "origin" else None, probing=probing)
+            reference, valid = build_reference(obs.ego, current, obs.agent_mask, T, dt, lane_y, speed, rc,
+                                               origin_y if rc.hold == "origin" else None, probing=probing)
         ego = EgoState(obs.ego)
 
         predicted = mixture  # the next step's belief update weighs the predictor's own p_k
@@ -362,9 +363,9 @@ class ClosedLoop:
         cand_cost = None
         if reference.dim() == 4 and (rc.progress_weight > 0 or rc.switch_cost > 0):
             cand_cost = candidate_costs(reference, speed * (T * dt), self._chosen, rc, switching=~probing)
-        if reference.dim() == 4 and self._routes is None:
-            shut = unused_candidate_costs(current, obs.agent_mask, lane_y, T, dt, rc)
-            cand_cost = shut.to(**kw) if cand_cost is None else cand_cost + shut.to(**kw)
+        if valid is not None:
+            shut = unused_candidate_costs(valid).to(**kw)
+            cand_cost = shut if cand_cost is None else cand_cost + shut
         extra = {} if cand_cost is None else {"candidate_cost": cand_cost}
         result: PlanResult = self.planner.plan(ego, reference, mixture, self._belief, agents_ref,
                                                warm_start=self._warm, **extra)

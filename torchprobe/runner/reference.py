@@ -243,7 +243,6 @@ def gap_slots(agents: Tensor, agent_mask: Tensor, lane_y: Tensor | float, horizo
 def gap_references(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon: int, dt: float,
                    lane_y: Tensor | float, cfg: ReferenceConfig, speed: Tensor | float,
                    origin_y: Tensor | float | None = None,
-                   align_distance: Tensor | float | None = None,
                    probing: Tensor | bool = False) -> tuple[Tensor, Tensor]:
     """Candidate references (B, C, T+1, 4), one per gap (see the module docstring),
     and valid (B, C). Invalid candidates (fewer vehicles than slots) repeat
@@ -256,8 +255,6 @@ def gap_references(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon: 
             (float or (B,)); None: the ego's current y (a misaligned candidate then
             holds the ego where it is laterally).
         speed: the plain reference's speed (sets the lane-change distance).
-        align_distance: float or (B,) [m], overrides ``cfg.align_distance`` (inf: no
-            candidate keeps to its own lane).
         probing: bool or (B,) bool, rows in the probing period (module docstring).
     """
     B = state0.shape[0]
@@ -281,8 +278,7 @@ def gap_references(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon: 
     lane_y = torch.as_tensor(lane_y, **kw).expand(B)[:, None, None]
     y0 = state0[:, None, None, 1]
     origin = y0 if origin_y is None else torch.as_tensor(origin_y, **kw).expand(B)[:, None, None]
-    align = torch.as_tensor(cfg.align_distance if align_distance is None else align_distance, **kw)
-    aligned = (1.0 - (slots - x).abs() / align.expand(B)[:, None, None]).clamp(0.0, 1.0)
+    aligned = (1.0 - (slots - x).abs() / cfg.align_distance).clamp(0.0, 1.0)
     aligned = torch.where(probe[..., None], torch.full_like(aligned, cfg.probe_lateral), aligned)
     goal = origin + (lane_y - origin) * aligned
     dist = (torch.as_tensor(speed, **kw).expand(B) * cfg.lateral_time).clamp_min(1.0)[:, None, None]
@@ -290,8 +286,8 @@ def gap_references(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon: 
     y = y0 + (goal - y0) * (s * s * (3.0 - 2.0 * s))
     ref = _assemble(x, y, dt)
     ref = torch.cat([ref[..., :3], v[..., None]], dim=-1)  # speed reference: the speed along x
-    # candidates beyond the real gaps repeat candidate 0 (an exact tie that the
-    # planner's argmin resolves to the lower index); with no vehicle at all, the plain one
+    # candidates beyond the real gaps repeat candidate 0 (priced out of the choice by
+    # the runner, :func:`unused_candidate_costs`); with no vehicle at all, the plain one
     filler = torch.where(valid[:, :1, None, None], ref[:, :1], plain[:, None])
     ref = torch.where(valid[..., None, None], ref, filler)
     return ref, valid
@@ -299,15 +295,15 @@ def gap_references(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon: 
 
 def build_reference(state0: Tensor, agents: Tensor, agent_mask: Tensor, horizon: int, dt: float,
                     lane_y: Tensor | float, speed: Tensor | float, cfg: ReferenceConfig,
-                    origin_y: Tensor | float | None = None, align_distance: Tensor | float | None = None,
-                    probing: Tensor | bool = False) -> Tensor:
-    """The reference the runner hands to the planner: (B, T+1, 4) with
-    ``candidates: lane``, else (B, N + 1, T+1, 4) gap candidates (with no agent
-    slots at all, the plain reference)."""
+                    origin_y: Tensor | float | None = None,
+                    probing: Tensor | bool = False) -> tuple[Tensor, Optional[Tensor]]:
+    """The reference the runner hands to the planner and which of its candidates are
+    real gaps: (B, T+1, 4) and None with ``candidates: lane`` (or no agent slots at
+    all: the plain reference), else (B, N + 1, T+1, 4) gap candidates and valid (B, C)
+    (:func:`gap_references`)."""
     if cfg.candidates == "lane" or agents.shape[1] == 0:
-        return lane_reference(state0, horizon, dt, speed, lane_y, cfg.lateral_time)
-    return gap_references(state0, agents, agent_mask, horizon, dt, lane_y, cfg, speed, origin_y, align_distance,
-                          probing)[0]
+        return lane_reference(state0, horizon, dt, speed, lane_y, cfg.lateral_time), None
+    return gap_references(state0, agents, agent_mask, horizon, dt, lane_y, cfg, speed, origin_y, probing)
 
 
 def candidate_costs(reference: Tensor, plain_distance: Tensor, previous: Optional[Tensor],
@@ -335,19 +331,17 @@ def candidate_costs(reference: Tensor, plain_distance: Tensor, previous: Optiona
     return cost
 
 
-def unused_candidate_costs(agents: Tensor, agent_mask: Tensor, lane_y: Tensor | float, horizon: int, dt: float,
-                           cfg: ReferenceConfig) -> Tensor:
+def unused_candidate_costs(valid: Tensor) -> Tensor:
     """``UNUSED_CANDIDATE_COST`` (B, C) for the copies of candidate 0 that stand in for
-    missing gaps, 0 for the real candidates (and candidate 0 itself, which with
-    nobody at all is the plain reference). The runner adds it to the selection cost.
+    missing gaps (``valid (B, C)`` False, from :func:`gap_references`), 0 for the real
+    candidates and for candidate 0 itself (which with nobody at all is the plain
+    reference). The runner adds it to the selection cost.
 
     Why: an exact tie between a copy and candidate 0 is broken by float rounding,
     and rounding differs with the batch: measured, A.1 alone chose a copy at one
     step and in a batch not (the episodes then 1e-9 m apart, and the recorded
     candidate index differed).
-
-    Args: agents (B, N, 4), agent_mask (B, N), as :func:`gap_slots`.
     """
-    valid = gap_slots(agents, agent_mask, lane_y, horizon, dt, cfg)[1].clone()
-    valid[:, 0] = True
-    return torch.where(valid, 0.0, UNUSED_CANDIDATE_COST).to(agents.dtype)
+    real = valid.clone()
+    real[:, 0] = True
+    return torch.where(real, 0.0, UNUSED_CANDIDATE_COST)
