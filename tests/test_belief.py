@@ -11,6 +11,8 @@ from torchprobe import (ParticleBelief, effective_sample_size, init_belief, obse
                         posterior_mean_cov, reweight, systematic_resample)
 from torchprobe.belief import gaussian_log_pdf_2d
 
+D64 = torch.float64
+
 
 def _belief(particles, weights) -> ParticleBelief:
     w = np.asarray(weights, dtype=np.float64)
@@ -266,3 +268,59 @@ def test_observation_log_likelihood_vs_numpy_mixture(rng, random_spd, ref_gauss_
             for m in range(M):
                 ref[b, n, m] = np.log((np.exp(log_p_hat[b, n, m]) * dens).sum())
     np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-10)
+
+
+# ---------------------------------------------------------------- switch transition
+
+def _weighted_rows(rng, B, N, M, D=3):
+    p = torch.tensor(rng.normal(size=(B, N, M, D)))
+    w = torch.tensor(rng.dirichlet(np.ones(M), size=(B, N)))
+    return ParticleBelief(p, torch.log(w))
+
+
+def test_rejuvenate_moves_exactly_rate_of_the_mass_to_prior_draws(rng):
+    from torchprobe.belief import rejuvenate
+    B, N, M, rate = 3, 4, 50, 0.1
+    old = _weighted_rows(rng, B, N, M)
+    mean, cov = torch.tensor([0.3, 0.5, 0.2], dtype=D64), torch.diag(torch.tensor([0.01, 0.04, 0.01], dtype=D64))
+    new = rejuvenate(old, mean, cov, rate, generator=torch.Generator().manual_seed(0))
+    w_old, w_new = old.log_weights.exp().numpy(), new.log_weights.exp().numpy()
+    fresh = ~np.isclose(new.particles.numpy(), old.particles.numpy()).all(-1)  # (B, N, M)
+    n = round(rate * M)
+    assert (fresh.sum(-1) == n).all()
+    np.testing.assert_allclose(w_new.sum(-1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.where(fresh, w_new, 0).sum(-1), rate, atol=1e-12)
+    np.testing.assert_allclose(w_new[fresh], rate / n, atol=1e-12)
+    # the kept particles keep their relative weights, scaled to 1 - rate
+    for b in range(B):
+        for i in range(N):
+            k = ~fresh[b, i]
+            np.testing.assert_allclose(w_new[b, i, k], (1 - rate) * w_old[b, i, k] / w_old[b, i, k].sum(), atol=1e-12)
+
+
+def test_rejuvenate_draws_from_the_prior(rng):
+    """The replaced particles' sample moments match N(mean, cov) (a different estimator:
+    numpy's mean / cov over many rows)."""
+    from torchprobe.belief import rejuvenate
+    old = _weighted_rows(rng, 1, 4000, 20)
+    mean = torch.tensor([0.35, 0.45, 0.25], dtype=D64)
+    cov = torch.tensor([[0.01, 0.004, 0.0], [0.004, 0.04, -0.002], [0.0, -0.002, 0.0025]], dtype=D64)
+    new = rejuvenate(old, mean, cov, 0.1, generator=torch.Generator().manual_seed(1))
+    fresh = ~np.isclose(new.particles.numpy(), old.particles.numpy()).all(-1)
+    x = new.particles.numpy()[fresh]  # (4000 * 2, 3)
+    se = np.sqrt(np.diag(cov.numpy()) / len(x))
+    assert (np.abs(x.mean(0) - mean.numpy()) < 4 * se).all()
+    np.testing.assert_allclose(np.cov(x.T), cov.numpy(), atol=4 * 0.04 * np.sqrt(2 / len(x)) + 1e-4)
+
+
+def test_rejuvenate_mask_and_zero_rate(rng):
+    from torchprobe.belief import rejuvenate
+    old = _weighted_rows(rng, 2, 3, 10)
+    mean, cov = torch.zeros(3, dtype=D64), torch.eye(3, dtype=D64)
+    same = rejuvenate(old, mean, cov, 0.0, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(same.particles, old.particles) and torch.equal(same.log_weights, old.log_weights)
+    mask = torch.tensor([[True, False, True], [False, False, True]])
+    new = rejuvenate(old, mean, cov, 0.2, generator=torch.Generator().manual_seed(0), mask=mask)
+    assert torch.equal(new.particles[~mask], old.particles[~mask])
+    assert torch.equal(new.log_weights[~mask], old.log_weights[~mask])
+    assert not torch.equal(new.particles[mask], old.particles[mask])

@@ -94,6 +94,46 @@ def systematic_resample(belief: ParticleBelief, generator: Optional[torch.Genera
     return ParticleBelief(particles=particles, log_weights=log_weights), do
 
 
+def rejuvenate(belief: ParticleBelief, mean: Tensor, cov: Tensor, rate: float,
+               generator: Optional[torch.Generator] = None, mask: Optional[Tensor] = None) -> ParticleBelief:
+    """The transition of a parameter that may switch: φ_t = φ_{t-1} with probability
+    1 - rate, else a fresh draw from the prior N(mean, cov).
+
+    The predicted belief (1 - rate) b + rate N(mean, cov) is represented by
+    replacing n = max(1, round(rate M)) particles, picked uniformly at random, with
+    prior draws that carry the mass ``rate`` (rate / n each); the others keep their
+    relative weights, rescaled to 1 - rate. The kept particles are a uniform
+    subsample, so they still represent b.
+
+    Args:
+        belief: particles (B, N, M, D).
+        mean: (D,) prior mean; cov: (D, D) prior covariance (SPD).
+        rate: switch probability per step, in [0, 1).
+        mask: (B, N) rows to transition (others unchanged).
+    Returns:
+        the predicted belief (same shapes).
+    """
+    B, N, M, D = belief.particles.shape
+    if rate <= 0.0 or M < 2:
+        return belief
+    dtype, device = belief.particles.dtype, belief.particles.device
+    n = min(M - 1, max(1, round(rate * M)))
+    # n distinct indices per row: the n smallest of M uniform keys
+    idx = torch.rand(B, N, M, generator=generator, dtype=dtype, device=device).argsort(dim=-1)[..., :n]
+    chol = torch.linalg.cholesky(cov.to(dtype=dtype, device=device))
+    z = torch.randn(B, N, n, D, generator=generator, dtype=dtype, device=device)
+    fresh = mean.to(dtype=dtype, device=device) + z @ chol.transpose(-1, -2)
+    fresh_mask = torch.zeros(B, N, M, dtype=torch.bool, device=device).scatter(-1, idx, True)
+    kept = torch.where(fresh_mask, torch.full_like(belief.log_weights, -math.inf), belief.log_weights)
+    kept = kept - torch.logsumexp(kept, dim=-1, keepdim=True) + math.log1p(-rate)
+    lw = torch.where(fresh_mask, torch.full_like(kept, math.log(rate / n)), kept)
+    particles = belief.particles.scatter(2, idx[..., None].expand(B, N, n, D), fresh)
+    if mask is not None:
+        particles = torch.where(mask[..., None, None], particles, belief.particles)
+        lw = torch.where(mask[..., None], lw, belief.log_weights)
+    return ParticleBelief(particles=particles, log_weights=lw)
+
+
 def posterior_mean_cov(belief: ParticleBelief) -> tuple[Tensor, Tensor]:
     """Weighted mean (B, N, D) and covariance (B, N, D, D) of the particles."""
     w = belief.log_weights.exp()[..., None]

@@ -14,7 +14,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Any, Literal, Mapping, Optional
 
 import yaml
 
@@ -173,6 +173,33 @@ class BeliefConfig:
     prior_std: tuple[float, float, float] = (0.05, 0.2, 0.05)
     resample_threshold: float = 0.5  # resample when ESS < threshold * M
     jitter_std: float = 0.02  # std of the jitter added on resampling
+    # The filter's transition: each step a driver's φ is redrawn from the prior with
+    # this probability (else kept), so a switch of behaviour is a jump the filter
+    # can follow within steps; jitter alone moves a narrowed cloud by ~0.005 per
+    # step (B.2, measured). 0 = φ constant. 0.05: at 0.03 A.1 merged behind the
+    # last vehicle, at 0.04 B.2's φ̂₂ fell by 0.19 within 1 s of the switch, at
+    # 0.05 by 0.30 (README, Scenarios).
+    switch_rate: float = 0.05
+    # p_k inside p̂_k(φ) in the update: "uniform" (1/K) or "predictor" (the
+    # prediction's own p_k). A predictor's p_k that already follows the observed
+    # speed (glk_speed: 0.96 on 'hold' while a driver holds) makes p̂_k the same
+    # for every φ, and the update learns nothing from what the driver does.
+    mode_prior: Literal["uniform", "predictor"] = "uniform"
+    # [-] particles are kept in [lo, hi]^D (a negative weight would reward collisions)
+    phi_bounds: tuple[float, float] = (0.0, 1.0)
+    # [m] bumper gap: a mode that brings an agent closer than this to the agent ahead
+    # of it in its lane (or closer than it is now) is one it cannot choose, and is
+    # left out of p̂_k(φ); None: every mode counts. Without it a driver braking for
+    # its leader reads as yielding to the ego (A.2's aggressive trailing driver,
+    # behind the yielding middle one, rose to φ̂₂ 0.72).
+    leader_gap: Optional[float] = 2.0
+    # the belief's observation model: "prediction" (the planner's prediction and
+    # its mode likelihoods) or "speed_modes" (a glk_speed predictor of its own with
+    # the accelerations and speed std below; its modes resolve the ±0.5 m/s² steps
+    # the reward drivers take, which the planner's ±1.5 m/s² modes read as holding)
+    observation: Literal["prediction", "speed_modes"] = "speed_modes"
+    observation_accelerations: tuple[float, ...] = (-1.5, -0.5, 0.0, 0.5, 1.5)
+    observation_speed_sigma: float = 0.02  # [m/s]
 
     def check(self, path: str) -> None:
         _positive(path, "num_particles", self.num_particles)
@@ -181,6 +208,21 @@ class BeliefConfig:
         if not 0.0 <= self.resample_threshold <= 1.0:
             raise ConfigError(f"{path}.resample_threshold: expected a value in [0, 1], got {self.resample_threshold}")
         _non_negative(path, "jitter_std", self.jitter_std)
+        if not 0.0 <= self.switch_rate < 1.0:
+            raise ConfigError(f"{path}.switch_rate: expected a value in [0, 1), got {self.switch_rate}")
+        if self.mode_prior not in ("uniform", "predictor"):
+            raise ConfigError(f"{path}.mode_prior: expected 'uniform' or 'predictor', got {self.mode_prior!r}")
+        lo, hi = self.phi_bounds
+        if not lo < hi:
+            raise ConfigError(f"{path}.phi_bounds: expected lo < hi, got {self.phi_bounds}")
+        if self.leader_gap is not None:
+            _non_negative(path, "leader_gap", self.leader_gap)
+        if self.observation not in ("prediction", "speed_modes"):
+            raise ConfigError(f"{path}.observation: expected 'prediction' or 'speed_modes', got {self.observation!r}")
+        acc = self.observation_accelerations
+        if len(acc) < 2 or any(b <= a for a, b in zip(acc, acc[1:])):
+            raise ConfigError(f"{path}.observation_accelerations: expected >= 2 ascending distinct values, got {acc}")
+        _positive(path, "observation_speed_sigma", self.observation_speed_sigma)
 
 
 @dataclass(frozen=True)

@@ -268,10 +268,10 @@ def test_belief_favours_the_particle_that_explains_the_motion():
                             torch.log(torch.full((1, 1, M), 0.5, dtype=torch.float64)))
     g = [torch.Generator().manual_seed(0)]
     new, step = update_belief(belief, pred, agents, ego, keep[None, None, 0], torch.ones(1, 1, dtype=torch.bool),
-                              BeliefConfig(resample_threshold=0.0), ObjectiveConfig(), g)
+                              BeliefConfig(resample_threshold=0.0, switch_rate=0.0), ObjectiveConfig(), g)
     w = new.log_weights.exp()[0, 0]
     assert w[0] > w[1] and step.updated.all() and not step.resampled.any()
     new, _ = update_belief(belief, pred, agents, ego, left[None, None, 0], torch.ones(1, 1, dtype=torch.bool),
-                           BeliefConfig(resample_threshold=0.0), ObjectiveConfig(), g)
+                           BeliefConfig(resample_threshold=0.0, switch_rate=0.0), ObjectiveConfig(), g)
     w = new.log_weights.exp()[0, 0]
     assert w[1] > w[0]

@@ -16,8 +16,23 @@ the ego's plan of the previous step, whose first step is what the ego executed
 observed position: the executed motion, plus what the ego meant to do next).
 Then the weights are normalised in log space and the rows whose effective
 sample size dropped below ``resample_threshold · M`` are resampled
-systematically with a Gaussian jitter (``jitter_std``), so that the filter can
-follow a driver who changes behaviour.
+systematically with a Gaussian jitter (``jitter_std``).
+
+Three departures from that plain filter, each measured on the paper's scenes
+(``BeliefConfig``; README, Scenarios):
+
+- before the reweighting, the transition of a φ that may switch: with
+  probability ``switch_rate`` a driver's φ is redrawn from the prior
+  (:func:`torchprobe.belief.rejuvenate`). Jitter alone let a cloud narrowed to
+  a std of 0.04 move 0.005 per step: B.2's switch went unseen;
+- p̂_k(φ) mixes with a uniform p_k (``mode_prior``), not the prediction's:
+  glk_speed's p_k follows the observed speed (0.96 on 'hold' while a driver
+  holds), which makes p̂_k alike for every φ and the observation uninformative;
+- the modes a driver could not take without running into the agent ahead of it
+  get p_k = 0 (``leader_gap``, :mod:`.leaders`): braking for a leader is not
+  yielding to the ego.
+
+Particles are kept in ``phi_bounds``.
 
 Randomness comes from one ``torch.Generator`` per scene, consumed row by row,
 so a scene's belief does not depend on which other scenes share its batch.
@@ -26,17 +41,20 @@ Shapes: B scenes, N agent slots, M particles, D = 3, K modes, T steps.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import torch
 
 from ..behaviour import boltzmann_log_likelihood, reward_features
-from ..belief import gaussian_log_pdf_2d, init_belief, observation_log_likelihood, reweight, systematic_resample
+from ..belief import (gaussian_log_pdf_2d, init_belief, observation_log_likelihood, rejuvenate, reweight,
+                      systematic_resample)
 from ..config import BeliefConfig, ObjectiveConfig
 from ..observation import KEEP, SceneObservation
 from ..predictors.lanes import interpolate_polyline, project_to_polyline, segments
 from ..types import AgentReference, GaussianMixture, ParticleBelief
+from .leaders import leader_feasible_modes
 
 Tensor = torch.Tensor
 
@@ -45,11 +63,33 @@ def initial_belief(cfg: BeliefConfig, num_agents: int, generators: Sequence[torc
                    dtype=torch.float32, device="cpu") -> ParticleBelief:
     """Prior belief N(φ̂, diag(std²)) for each scene, one generator per scene (on
     ``device``; drawn in float64, then cast). Particles (B = len(generators), N, M, D)."""
-    mean = torch.tensor(cfg.prior_mean, dtype=torch.float64, device=device)
-    cov = torch.diag(torch.tensor(cfg.prior_std, dtype=torch.float64, device=device) ** 2)
+    mean, cov = prior_mean_cov(cfg, device=device)
     rows = [init_belief(mean, cov, 1, num_agents, cfg.num_particles, generator=g) for g in generators]
-    return ParticleBelief(particles=torch.cat([r.particles for r in rows]).to(device=device, dtype=dtype),
+    lo, hi = cfg.phi_bounds
+    return ParticleBelief(particles=torch.cat([r.particles for r in rows]).clamp(lo, hi).to(device=device, dtype=dtype),
                           log_weights=torch.cat([r.log_weights for r in rows]).to(device=device, dtype=dtype))
+
+
+def prior_mean_cov(cfg: BeliefConfig, dtype=torch.float64, device="cpu") -> tuple[Tensor, Tensor]:
+    """The prior N(φ̂, diag(std²)): mean (D,), covariance (D, D)."""
+    mean = torch.tensor(cfg.prior_mean, dtype=dtype, device=device)
+    return mean, torch.diag(torch.tensor(cfg.prior_std, dtype=dtype, device=device) ** 2)
+
+
+def update_mode_probs(prediction: GaussianMixture, cfg: BeliefConfig, vehicle_length: float,
+                      vehicle_width: float) -> GaussianMixture:
+    """The prediction with the p_k the update mixes p̂_k(φ) with: uniform or the
+    predictor's (``cfg.mode_prior``), zero on the modes that run into the agent
+    ahead (``cfg.leader_gap``), renormalised. Padding rows keep theirs."""
+    probs = prediction.probs
+    if cfg.mode_prior == "uniform":
+        probs = torch.full_like(probs, 1.0 / probs.shape[-1])
+    if cfg.leader_gap is not None:
+        feasible = leader_feasible_modes(prediction, vehicle_length, vehicle_width, cfg.leader_gap)
+        probs = probs * feasible.to(probs.dtype)
+    probs = probs / probs.sum(-1, keepdim=True).clamp_min(torch.finfo(probs.dtype).tiny)
+    probs = torch.where(prediction.mask[..., None], probs, prediction.probs)
+    return dataclasses.replace(prediction, probs=probs)
 
 
 def agent_reference(obs: SceneObservation, v_bar: Tensor | float, horizon: int, dt: float) -> AgentReference:
@@ -136,16 +176,28 @@ def belief_log_likelihood(belief: ParticleBelief, prediction: GaussianMixture, a
 def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: AgentReference, ego_path: Tensor,
                   observed: Tensor, observed_mask: Tensor, cfg: BeliefConfig, objective: ObjectiveConfig,
                   generators: Sequence[torch.Generator], mode_log_likelihood: Optional[Tensor] = None,
-                  mode_mask: Optional[Tensor] = None) -> tuple[ParticleBelief, BeliefStep]:
-    """One filter step: reweight by :func:`belief_log_likelihood`, then systematic
+                  mode_mask: Optional[Tensor] = None, vehicle_length: float = 5.0,
+                  vehicle_width: float = 2.0) -> tuple[ParticleBelief, BeliefStep]:
+    """One filter step: the switch transition (``cfg.switch_rate``), reweight by
+    :func:`belief_log_likelihood` on :func:`update_mode_probs`, then systematic
     resampling with jitter below the ESS threshold, scene by scene with its own
-    generator (``generators[b]`` for row b).
+    generator (``generators[b]`` for row b), and the particles kept in
+    ``cfg.phi_bounds``.
 
     ``observed_mask (B, N)``: agents observed now that were also predicted at the
-    last step; the others keep their belief unchanged.
+    last step; the others keep their belief unchanged. ``vehicle_length`` /
+    ``vehicle_width`` [m]: the bodies' size, for the leader gap.
     """
     B, N, M, _ = belief.particles.shape
     mask = observed_mask & prediction.mask & torch.isfinite(observed).all(-1)
+    if cfg.switch_rate > 0 and B:
+        mean, cov = prior_mean_cov(cfg, belief.particles.dtype, belief.particles.device)
+        rows = [rejuvenate(ParticleBelief(belief.particles[i:i + 1], belief.log_weights[i:i + 1]), mean, cov,
+                           cfg.switch_rate, generator=generators[i], mask=mask[i:i + 1]) for i in range(B)]
+        lo, hi = cfg.phi_bounds
+        belief = ParticleBelief(torch.cat([r.particles for r in rows]).clamp(lo, hi),
+                                torch.cat([r.log_weights for r in rows]))
+    prediction = update_mode_probs(prediction, cfg, vehicle_length, vehicle_width)
     ll = belief_log_likelihood(belief, prediction, agents, ego_path, observed, objective, mode_log_likelihood,
                                mode_mask)
     ll = torch.where(mask[..., None] & torch.isfinite(ll), ll, torch.zeros_like(ll))
@@ -160,6 +212,8 @@ def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: A
         lws.append(new.log_weights)
         res.append(did)
     out = ParticleBelief(torch.cat(parts), torch.cat(lws)) if B else post
+    lo, hi = cfg.phi_bounds
+    out = ParticleBelief(out.particles.clamp(lo, hi), out.log_weights)
     resampled = torch.cat(res) if B else torch.zeros(0, N, dtype=torch.bool)
     return out, BeliefStep(log_likelihood=ll, updated=mask, resampled=resampled, ess=ess)
 

@@ -181,6 +181,13 @@ class ClosedLoop:
                              f"the planner's {T} / {dt}")
         self.predictor_name = predictor if isinstance(predictor, str) else getattr(self.predictor, "name", "custom")
         self.belief_cfg = belief_cfg or BeliefConfig()
+        # the belief's observation model: the planner's prediction, or speed modes of its own
+        bc = self.belief_cfg
+        self.observer: Optional[Predictor] = None
+        if bc.observation == "speed_modes":
+            acc = tuple(bc.observation_accelerations)
+            self.observer = make_predictor("glk_speed", horizon=T, dt=dt, num_modes=len(acc), accelerations=acc,
+                                           prior=(1.0,) * len(acc), speed_sigma=bc.observation_speed_sigma)
         self.reference_cfg = reference_cfg or ReferenceConfig()
         self.env_overrides = dict(env_overrides or {})
         self.history_length = int(history_length)
@@ -259,6 +266,8 @@ class ClosedLoop:
         self._wall = 0.0
         self._num_agents = N
         self._pred_state = self.predictor.init_state(B, N, self.device, self.dtype)
+        self._obs_state = None if self.observer is None else self.observer.init_state(B, N, self.device, self.dtype)
+        self._prev_obs_pred = None  # the observer's previous prediction (None: the planner's is used)
         self._belief = initial_belief(self.belief_cfg, N, [e.generator for e in self.episodes], self.dtype,
                                       self.device)
         self._prev_pred = self._prev_agents = self._prev_path = self._warm = self._chosen = None
@@ -286,6 +295,8 @@ class ClosedLoop:
         idx = torch.tensor(keep, dtype=torch.long)
         self._rows = [self._rows[i] for i in keep]
         self._pred_state = take_rows(self._pred_state, idx)
+        self._obs_state = take_rows(self._obs_state, idx)
+        self._prev_obs_pred = take_rows(self._prev_obs_pred, idx)
         self._belief = take_rows(self._belief, idx)
         self._prev_pred = take_rows(self._prev_pred, idx)
         self._prev_agents = take_rows(self._prev_agents, idx)
@@ -306,14 +317,18 @@ class ClosedLoop:
         # predict first (every row, ended ones too): a predictor's output may carry the
         # likelihood of this observation under its previous modes, for the belief
         out = self.predictor(obs, self._pred_state)
+        seen_by = out if self.observer is None else self.observer(obs, self._obs_state)
         tick = self._lap("predict_s", tick)
         if self._prev_pred is not None:
             observed = obs.current[..., :2]
             seen = obs.agent_mask & obs.history_mask[:, :, -1]
             path = executed_ego_path(self._prev_path, obs.ego[:, :2])
-            self._belief, _ = update_belief(self._belief, self._prev_pred, self._prev_agents, path, observed, seen,
+            before = self._prev_pred if self.observer is None else self._prev_obs_pred
+            length = eps[0].vehicle_length if eps else 5.0
+            self._belief, _ = update_belief(self._belief, before, self._prev_agents, path, observed, seen,
                                             self.belief_cfg, self.objective, [ep.generator for ep in eps],
-                                            out.mode_log_likelihood, out.mode_log_likelihood_mask)
+                                            seen_by.mode_log_likelihood, seen_by.mode_log_likelihood_mask,
+                                            vehicle_length=length)
         mean, _ = posterior_mean_cov(self._belief)
         for i, ep in enumerate(eps):
             ep.phi.append(mean[i].detach().cpu().double().numpy())
@@ -323,6 +338,8 @@ class ClosedLoop:
         tick = self._lap("belief_s", tick)
 
         self._pred_state = out.state
+        if self.observer is not None:
+            self._obs_state, self._prev_obs_pred = seen_by.state, seen_by.mixture
         mixture = out.mixture
         keep = [i for i, ep in enumerate(eps) if not ep.done]
         if len(keep) < len(eps):
