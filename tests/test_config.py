@@ -109,6 +109,13 @@ def test_wrong_type(data, field):
     ({"belief": {"num_particles": 0}}, "belief.num_particles"),
     ({"belief": {"prior_std": [0.1, 0.0, 0.1]}}, "belief.prior_std[1]"),
     ({"belief": {"jitter_std": -0.01}}, "belief.jitter_std"),
+    ({"belief": {"switch_rate": 1.0}}, "belief.switch_rate"),
+    ({"belief": {"switch_rate": -0.1}}, "belief.switch_rate"),
+    ({"belief": {"phi_bounds": [1.0, 0.0]}}, "belief.phi_bounds"),
+    ({"belief": {"leader_gap": -1.0}}, "belief.leader_gap"),
+    ({"belief": {"observation_accelerations": [0.0, 0.0]}}, "belief.observation_accelerations"),
+    ({"belief": {"observation_accelerations": [0.5]}}, "belief.observation_accelerations"),
+    ({"belief": {"observation_speed_sigma": 0.0}}, "belief.observation_speed_sigma"),
 ])
 def test_out_of_range(data, field):
     with pytest.raises(ConfigError) as ei:
@@ -121,6 +128,8 @@ def test_out_of_range(data, field):
     ({"objective": {"info": {"tau_scale": "per-mode"}}}, "objective.info.tau_scale", "per_mode"),
     ({"objective": {"info": {"variant": "expectd"}}}, "objective.info.variant", "expected"),
     ({"objective": {"risk": {"about": "planned"}}}, "objective.risk.about", "plan"),
+    ({"belief": {"mode_prior": "uniformly"}}, "belief.mode_prior", "uniform"),
+    ({"belief": {"observation": "speed-modes"}}, "belief.observation", "speed_modes"),
 ])
 def test_bad_literal(data, field, hint):
     with pytest.raises(ConfigError, match="expected one of") as ei:

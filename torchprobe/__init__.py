@@ -5,8 +5,8 @@ dims, S = 4 ego state, U = 2 controls. See README "Shapes".
 """
 from .barrier import barrier_cost, barrier_terms, mahalanobis, precision_2x2
 from .behaviour import boltzmann_log_likelihood, distance_feature, reward_features, saturate
-from .belief import (effective_sample_size, init_belief, observation_log_likelihood, posterior_mean_cov, reweight,
-                     systematic_resample)
+from .belief import (effective_sample_size, init_belief, observation_log_likelihood, posterior_mean_cov, rejuvenate,
+                     reweight, systematic_resample)
 from .config import (BarrierConfig, BehaviourConfig, BeliefConfig, ConfigError, InfoConfig, ObjectiveConfig,
                      RiskConfig, UtilityConfig, load_config)
 from .costs import COST_TERMS, CostTerm, register_cost_term
@@ -31,6 +31,6 @@ __all__ = [
     "boltzmann_log_likelihood", "bures_sq", "distance_feature", "effective_sample_size", "ego_covariance",
     "expected_info_gain", "info_gain", "init_belief", "load_config", "mahalanobis", "make_predictor", "mode_risk",
     "observation_log_likelihood", "posterior_mean_cov", "precision_2x2", "prepare_scene", "register_cost_term", "register_predictor",
-    "reward_features", "reweight", "risk_cutoff_mask", "rollout", "saturate", "systematic_resample",
+    "reward_features", "rejuvenate", "reweight", "risk_cutoff_mask", "rollout", "saturate", "systematic_resample",
     "utility_cost", "wasserstein2",
 ]

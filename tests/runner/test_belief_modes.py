@@ -2,6 +2,7 @@
 probabilities the planner gets; checked against direct per-particle computations."""
 import math
 
+import pytest
 import torch
 
 from torchprobe.behaviour import reward_features
@@ -161,5 +162,32 @@ def test_next_belief_update_uses_the_predictors_probabilities(monkeypatch):
     loop.step()
     assert torch.equal(loop._prev_pred.probs, seen["predictor_probs"])
     assert not torch.allclose(loop._prev_pred.probs, torch.full_like(loop._prev_pred.probs, 1 / 3))
+    for ep in loop.episodes:
+        ep.env.close()
+
+
+@pytest.mark.parametrize("observation,K", [("speed_modes", 5), ("prediction", 3)])
+def test_closed_loop_belief_sees_its_own_observation_model(monkeypatch, observation, K):
+    """observation: speed_modes gives the belief update the five-mode observer's previous
+    prediction and likelihoods; "prediction" the planner's (glk_speed, three modes)."""
+    import torchprobe.runner.closed_loop as cl
+    from torchprobe.config import PlannerConfig
+
+    got = []
+    real = cl.update_belief
+
+    def spy(belief, prediction, *args, **kw):
+        mode_ll = args[7]  # (agents, path, observed, seen, cfg, objective, generators, mode_ll, mask)
+        got.append((prediction.probs.shape[-1], mode_ll.shape[-1]))
+        return real(belief, prediction, *args, **kw)
+
+    monkeypatch.setattr(cl, "update_belief", spy)
+    loop = cl.ClosedLoop("B.1", PlannerConfig(name="probing", iterations=2, guesses=("coast",)), predictor="glk_speed",
+                         belief_cfg=BeliefConfig(num_particles=16, observation=observation), record=False)
+    loop.reset([0], max_steps=3)
+    for _ in range(3):
+        loop.step()
+    assert got and all(k == K and k_ll == K for k, k_ll in got)
+    assert loop._prev_pred.probs.shape[-1] == 3  # the planner's prediction is unchanged
     for ep in loop.episodes:
         ep.env.close()

@@ -4,7 +4,8 @@ planner call per control step (10 Hz).
 Each control step, for the episodes still running (rows of the batch)::
 
     env --observe--> SceneObservation --predictor (stateful)--> GaussianMixture
-        --belief update (previous prediction vs. where the agents went)-->
+        --belief update (previous prediction vs. where the agents went; by
+          default the prediction of the belief's own speed-modes observer)-->
         ParticleBelief --reference (+ gap candidates)--> Planner.plan (one call)
         --u(0) = (a, ω) -> action_from_controls--> env.step
 
@@ -144,7 +145,11 @@ class ClosedLoop:
         planner_cfg: the planner's config (ignored when ``planner`` is given).
         predictor: a registered predictor name (built with the planner's horizon and
             dt) or a :class:`Predictor`.
-        belief_cfg, reference_cfg: the belief prior / filter and the reference.
+        belief_cfg, reference_cfg: the belief prior / filter and the reference. With
+            ``belief_cfg.observation == "speed_modes"`` the belief update runs on a
+            glk_speed predictor of its own (``belief_cfg.observation_accelerations``,
+            uniform prior), called beside ``predictor`` every step; the planner
+            still gets ``predictor``'s prediction.
         env_overrides: LaneChangeConfig fields for every env (``make_env``).
         history_length: H, observed history steps given to the predictor.
         dtype, device: of every tensor in the loop (the envs are numpy float64).
