@@ -302,15 +302,23 @@ def test_rejuvenate_draws_from_the_prior(rng):
     """The replaced particles' sample moments match N(mean, cov) (a different estimator:
     numpy's mean / cov over many rows)."""
     from torchprobe.belief import rejuvenate
-    old = _weighted_rows(rng, 1, 4000, 20)
+    old = _weighted_rows(rng, 1, 20000, 20)
     mean = torch.tensor([0.35, 0.45, 0.25], dtype=D64)
     cov = torch.tensor([[0.01, 0.004, 0.0], [0.004, 0.04, -0.002], [0.0, -0.002, 0.0025]], dtype=D64)
     new = rejuvenate(old, mean, cov, 0.1, generator=torch.Generator().manual_seed(1))
     fresh = ~np.isclose(new.particles.numpy(), old.particles.numpy()).all(-1)
-    x = new.particles.numpy()[fresh]  # (4000 * 2, 3)
+    x = new.particles.numpy()[fresh]  # (20000 * 2, 3)
     se = np.sqrt(np.diag(cov.numpy()) / len(x))
     assert (np.abs(x.mean(0) - mean.numpy()) < 4 * se).all()
     np.testing.assert_allclose(np.cov(x.T), cov.numpy(), atol=4 * 0.04 * np.sqrt(2 / len(x)) + 1e-4)
+
+
+def test_rejuvenate_rejects_a_rate_outside_0_1(rng):
+    from torchprobe.belief import rejuvenate
+    old = _weighted_rows(rng, 1, 1, 10)
+    for rate in (1.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match="rate"):
+            rejuvenate(old, torch.zeros(3, dtype=D64), torch.eye(3, dtype=D64), rate)
 
 
 def test_rejuvenate_mask_and_zero_rate(rng):

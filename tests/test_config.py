@@ -116,6 +116,7 @@ def test_wrong_type(data, field):
     ({"belief": {"observation_accelerations": [0.0, 0.0]}}, "belief.observation_accelerations"),
     ({"belief": {"observation_accelerations": [0.5]}}, "belief.observation_accelerations"),
     ({"belief": {"observation_speed_sigma": 0.0}}, "belief.observation_speed_sigma"),
+    ({"belief": {"prior_mean": [0.35, 1.2, 0.25]}}, "belief.prior_mean[1]"),
 ])
 def test_out_of_range(data, field):
     with pytest.raises(ConfigError) as ei:

@@ -100,7 +100,7 @@ def rejuvenate(belief: ParticleBelief, mean: Tensor, cov: Tensor, rate: float,
     1 - rate, else a fresh draw from the prior N(mean, cov).
 
     The predicted belief (1 - rate) b + rate N(mean, cov) is represented by
-    replacing n = max(1, round(rate M)) particles, picked uniformly at random, with
+    replacing n = max(1, round(rate M)) particles (at most M - 1), picked uniformly at random, with
     prior draws that carry the mass ``rate`` (rate / n each); the others keep their
     relative weights, rescaled to 1 - rate. The kept particles are a uniform
     subsample, so they still represent b.
@@ -114,7 +114,9 @@ def rejuvenate(belief: ParticleBelief, mean: Tensor, cov: Tensor, rate: float,
         the predicted belief (same shapes).
     """
     B, N, M, D = belief.particles.shape
-    if rate <= 0.0 or M < 2:
+    if not 0.0 <= rate < 1.0:
+        raise ValueError(f"rate: expected a value in [0, 1), got {rate}")
+    if rate == 0.0 or M < 2:
         return belief
     dtype, device = belief.particles.dtype, belief.particles.device
     n = min(M - 1, max(1, round(rate * M)))

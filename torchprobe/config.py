@@ -215,13 +215,18 @@ class BeliefConfig:
         lo, hi = self.phi_bounds
         if not lo < hi:
             raise ConfigError(f"{path}.phi_bounds: expected lo < hi, got {self.phi_bounds}")
+        for i, v in enumerate(self.prior_mean):
+            if not lo <= v <= hi:
+                raise ConfigError(f"{path}.prior_mean[{i}]: expected a value within phi_bounds {self.phi_bounds}, "
+                                  f"got {v}")
         if self.leader_gap is not None:
             _non_negative(path, "leader_gap", self.leader_gap)
         if self.observation not in ("prediction", "speed_modes"):
             raise ConfigError(f"{path}.observation: expected 'prediction' or 'speed_modes', got {self.observation!r}")
         acc = self.observation_accelerations
-        if len(acc) < 2 or any(b <= a for a, b in zip(acc, acc[1:])):
-            raise ConfigError(f"{path}.observation_accelerations: expected >= 2 ascending distinct values, got {acc}")
+        if not 2 <= len(acc) < 50 or any(b <= a for a, b in zip(acc, acc[1:])):
+            # < 50: the observer's mode floor (0.02) must stay below 1 / K
+            raise ConfigError(f"{path}.observation_accelerations: expected 2 to 49 ascending distinct values, got {acc}")
         _positive(path, "observation_speed_sigma", self.observation_speed_sigma)
 
 

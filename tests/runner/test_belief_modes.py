@@ -93,6 +93,16 @@ def test_default_update_mixes_with_uniform_mode_probabilities():
     assert torch.allclose(step.log_likelihood[0, 0], want, atol=1e-9)
 
 
+def test_uniform_mode_prior_only_over_the_modes_offered():
+    """A mode the predictor gives p_k = 0 (e.g. GLK's missing lane) stays out under the
+    uniform prior: p_k = (1/2, 0, 1/2), not 1/3 each."""
+    from torchprobe.runner.belief_update import update_mode_probs
+    pred, _, _, _ = _scene()
+    pred = GaussianMixture(pred.means, pred.covs, torch.tensor([[[0.7, 0.0, 0.3]]], dtype=D64), pred.mask)
+    got = update_mode_probs(pred, BeliefConfig(**dict(PLAIN, mode_prior="uniform")), 5.0, 2.0).probs
+    assert torch.allclose(got, torch.tensor([[[0.5, 0.0, 0.5]]], dtype=D64))
+
+
 def test_modes_that_run_into_the_leader_are_left_out():
     """A second agent 9 m ahead of the first at 4 m/s: the first's hold and close-up
     modes (6 m/s) would leave under 2 m, so only yielding counts: p_k = (1, 0, 0)."""

@@ -16,17 +16,18 @@ def _along(s0, v0, a, t):
     return s0 + v0 * t + 0.5 * a * t * t
 
 
-def _mixture(agents, angle=0.0, probs=None, mask=None):
+def _mixture(agents, angle=0.0, probs=None, mask=None, drift=None):
     """agents: list of (s0, lateral, v0); every agent gets the five constant-acceleration
-    modes ACC (mean path rotated by ``angle``); probs default: all on 'hold'."""
+    modes ACC (mean path rotated by ``angle``); probs default: all on 'hold'. ``drift``:
+    per agent a sideways speed [m/s] (it leaves its lane)."""
     t = torch.arange(1, T + 1, dtype=D64) * DT
     c, s = math.cos(angle), math.sin(angle)
     rows = []
-    for s0, lat, v0 in agents:
+    for n, (s0, lat, v0) in enumerate(agents):
         modes = []
         for a in ACC:
             x = _along(s0, v0, a, t)
-            y = torch.full_like(t, lat)
+            y = lat + (0.0 if drift is None else drift[n]) * t
             modes.append(torch.stack([c * x - s * y, s * x + c * y], -1))
         rows.append(torch.stack(modes))
     means = torch.stack(rows)[None]  # (1, N, K, T, 2)
@@ -97,3 +98,14 @@ def test_leader_path_is_its_probability_weighted_mean():
     brake = leader_feasible_modes(_mixture(agents, probs=probs), L, W, GAP)[0, 0]
     assert hold.tolist() == [True, True, True, True, False]  # +1.5 closes 4.7 m in 2.5 s
     assert brake.tolist() == [True, False, False, False, False]  # 5 - ½ (1.5 - 0.5) 2.5² < 2
+
+
+def test_a_leader_that_leaves_the_lane_stops_constraining():
+    # as in the first test (5 m bumper gap, closing at 1.5 m/s), but the leader moves
+    # sideways at 2 m/s: it is clear of the follower (2 m) after 1 s, before any mode
+    # closes the gap below 2 m, so every mode counts
+    agents = [(0.0, 0.0, 6.0), (10.0, 0.0, 4.5)]
+    assert leader_feasible_modes(_mixture(agents, drift=[0.0, 2.0]), L, W, GAP)[0, 0].all()
+    # drifting slowly (0.5 m/s: still overlapping at 2.5 s) it still rules the fast modes out
+    slow = leader_feasible_modes(_mixture(agents, drift=[0.0, 0.5]), L, W, GAP)[0, 0]
+    assert slow.tolist() == [True, True, False, False, False]

@@ -35,7 +35,9 @@ Three departures from that plain filter, each measured on the paper's scenes
 Particles are kept in ``phi_bounds``.
 
 Randomness comes from one ``torch.Generator`` per scene, consumed row by row,
-so a scene's belief does not depend on which other scenes share its batch.
+so a scene's belief does not depend on which other scenes share its batch, as
+long as the batch has as many agent slots (the draws are per slot: a batch
+padded to more agents draws more numbers per row).
 
 Shapes: B scenes, N agent slots, M particles, D = 3, K modes, T steps.
 """
@@ -78,15 +80,18 @@ def prior_mean_cov(cfg: BeliefConfig, dtype=torch.float64, device="cpu") -> tupl
 
 def update_mode_probs(prediction: GaussianMixture, cfg: BeliefConfig, vehicle_length: float,
                       vehicle_width: float) -> GaussianMixture:
-    """The prediction with the p_k the update mixes p̂_k(φ) with: uniform or the
-    predictor's (``cfg.mode_prior``), zero on the modes that run into the agent
-    ahead (``cfg.leader_gap``), renormalised. Padding rows keep theirs."""
+    """The prediction with the p_k the update mixes p̂_k(φ) with: uniform over the
+    modes with p_k > 0, or the predictor's (``cfg.mode_prior``), zero on the modes
+    that run into the agent ahead (``cfg.leader_gap``; unless that leaves none),
+    renormalised. Padding rows keep theirs."""
     probs = prediction.probs
-    if cfg.mode_prior == "uniform":
-        probs = torch.full_like(probs, 1.0 / probs.shape[-1])
+    if cfg.mode_prior == "uniform":  # uniform over the modes the predictor offers (p_k > 0)
+        probs = (probs > 0).to(probs.dtype)
     if cfg.leader_gap is not None:
         feasible = leader_feasible_modes(prediction, vehicle_length, vehicle_width, cfg.leader_gap)
-        probs = probs * feasible.to(probs.dtype)
+        kept = probs * feasible.to(probs.dtype)
+        # none of the offered modes feasible: all of them count (as when none is feasible at all)
+        probs = torch.where(kept.sum(-1, keepdim=True) > 0, kept, probs)
     probs = probs / probs.sum(-1, keepdim=True).clamp_min(torch.finfo(probs.dtype).tiny)
     probs = torch.where(prediction.mask[..., None], probs, prediction.probs)
     return dataclasses.replace(prediction, probs=probs)

@@ -14,8 +14,9 @@ Geometry, per scene, from the prediction alone (each agent's mean path
 Σ_k p_k μ_k(t), t = 1..T): agent j leads agent i if at t = 1 it is ahead of i
 along i's direction of travel and their bodies overlap sideways (centre offset
 below the width). Mode k of i is infeasible if along that direction it comes
-closer than ``min_gap`` bumper to bumper to j's mean path at any t, or closer
-than it is at t = 1 if it is closer already. If no mode is feasible, all count
+closer than ``min_gap`` bumper to bumper to j's mean path at any t where the
+two still overlap sideways, or closer than it is at t = 1 if it is closer
+already. If no mode is feasible, all count
 (an emergency says nothing about φ either way, and an empty set has no
 likelihood).
 
@@ -55,9 +56,13 @@ def leader_feasible_modes(prediction: GaussianMixture, vehicle_length: float, ve
     lead &= moving[:, :, None]
     if not bool(lead.any()):
         return feasible
-    # separation along i's direction between mode k of i and j's mean path, (B, i, j, K, T)
-    sep = ((mean_path[:, None, :, None] - means[:, :, None]) * tangent[:, :, None, None, None]).sum(-1)
-    gap = sep - vehicle_length
+    # separation along i's direction between mode k of i and j's mean path, (B, i, j, K, T),
+    # counted only at the steps where the bodies still overlap sideways (a leader that
+    # leaves the lane, or crosses it, stops constraining i once it is out of the way)
+    rel_t = mean_path[:, None, :, None] - means[:, :, None]
+    sep = (rel_t * tangent[:, :, None, None, None]).sum(-1)
+    beside = (rel_t * normal[:, :, None, None, None]).sum(-1).abs() < vehicle_width
+    gap = torch.where(beside, sep - vehicle_length, torch.full_like(sep, torch.inf))
     now = (ahead - vehicle_length)[..., None]  # (B, i, j, 1) bumper gap at t = 1
     need = torch.minimum(torch.full_like(now, min_gap), now)
     ok = (gap.amin(-1) >= need - 1e-6) | ~lead[..., None]  # (B, i, j, K)
