@@ -67,9 +67,14 @@ def initial_belief(cfg: BeliefConfig, num_agents: int, generators: Sequence[torc
     ``device``; drawn in float64, then cast). Particles (B = len(generators), N, M, D)."""
     mean, cov = prior_mean_cov(cfg, device=device)
     rows = [init_belief(mean, cov, 1, num_agents, cfg.num_particles, generator=g) for g in generators]
-    lo, hi = cfg.phi_bounds
-    return ParticleBelief(particles=torch.cat([r.particles for r in rows]).clamp(lo, hi).to(device=device, dtype=dtype),
+    particles = _bounded(torch.cat([r.particles for r in rows]), cfg)
+    return ParticleBelief(particles=particles.to(device=device, dtype=dtype),
                           log_weights=torch.cat([r.log_weights for r in rows]).to(device=device, dtype=dtype))
+
+
+def _bounded(particles: Tensor, cfg: BeliefConfig) -> Tensor:
+    """Particles (..., D) clamped to ``cfg.phi_bounds``."""
+    return particles.clamp(*cfg.phi_bounds)
 
 
 def prior_mean_cov(cfg: BeliefConfig, dtype=torch.float64, device="cpu") -> tuple[Tensor, Tensor]:
@@ -199,8 +204,7 @@ def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: A
         mean, cov = prior_mean_cov(cfg, belief.particles.dtype, belief.particles.device)
         rows = [rejuvenate(ParticleBelief(belief.particles[i:i + 1], belief.log_weights[i:i + 1]), mean, cov,
                            cfg.switch_rate, generator=generators[i], mask=mask[i:i + 1]) for i in range(B)]
-        lo, hi = cfg.phi_bounds
-        belief = ParticleBelief(torch.cat([r.particles for r in rows]).clamp(lo, hi),
+        belief = ParticleBelief(_bounded(torch.cat([r.particles for r in rows]), cfg),
                                 torch.cat([r.log_weights for r in rows]))
     prediction = update_mode_probs(prediction, cfg, vehicle_length, vehicle_width)
     ll = belief_log_likelihood(belief, prediction, agents, ego_path, observed, objective, mode_log_likelihood,
@@ -217,8 +221,7 @@ def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: A
         lws.append(new.log_weights)
         res.append(did)
     out = ParticleBelief(torch.cat(parts), torch.cat(lws)) if B else post
-    lo, hi = cfg.phi_bounds
-    out = ParticleBelief(out.particles.clamp(lo, hi), out.log_weights)
+    out = ParticleBelief(_bounded(out.particles, cfg), out.log_weights)
     resampled = torch.cat(res) if B else torch.zeros(0, N, dtype=torch.bool)
     return out, BeliefStep(log_likelihood=ll, updated=mask, resampled=resampled, ess=ess)
 

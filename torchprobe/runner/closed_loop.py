@@ -329,11 +329,10 @@ class ClosedLoop:
             seen = obs.agent_mask & obs.history_mask[:, :, -1]
             path = executed_ego_path(self._prev_path, obs.ego[:, :2])
             before = self._prev_pred if self.observer is None else self._prev_obs_pred
-            length = eps[0].vehicle_length if eps else 5.0
             self._belief, _ = update_belief(self._belief, before, self._prev_agents, path, observed, seen,
                                             self.belief_cfg, self.objective, [ep.generator for ep in eps],
                                             seen_by.mode_log_likelihood, seen_by.mode_log_likelihood_mask,
-                                            vehicle_length=length)
+                                            vehicle_length=eps[0].vehicle_length)
         mean, _ = posterior_mean_cov(self._belief)
         for i, ep in enumerate(eps):
             ep.phi.append(mean[i].detach().cpu().double().numpy())
