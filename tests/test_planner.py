@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from torchprobe.barrier import mahalanobis, precision_2x2
-from torchprobe.config import InfoConfig, ObjectiveConfig, PlannerConfig, load_config
+from torchprobe.config import InfoConfig, ObjectiveConfig, PlannerConfig, SafetyConfig, load_config
 from torchprobe.objective import Objective
 from torchprobe.planner import Planner, shift_controls
 from torchprobe.scene import prepare_scene
@@ -48,7 +48,8 @@ def test_clear_road_tracks_reference():
 def test_mode_ahead_keeps_barrier_distance():
     # an agent 10 m ahead in the ego's lane, slower; the reference drives into it
     s = lane_scene([(10.0, 0.0, 4.0)], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.0, 8.0), ref_speed=8.0)
-    cfg = PlannerConfig(name="no_probing", iterations=80)
+    # the soft barrier alone: the safety layer, which would keep the bodies apart anyway, off
+    cfg = PlannerConfig(name="no_probing", iterations=80, safety=SafetyConfig(enabled=False))
     r = plan(cfg, s)
     p = s.prediction
     maha = mahalanobis(r.states[0, 1:, :2] - p.means[0, 0, 0], precision_2x2(p.covs[0, 0, 0]))

@@ -271,6 +271,50 @@ class ChanceConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """The safety layer under every planner (DESIGN.md, Safety layer).
+
+    Three parts, each over every agent mode whose probability is at least
+    ``prob_floor``: a footprint term in the solve (the ego's and the agents'
+    bodies covered by ``circles`` circles each; its cost grows without bound as
+    the covers touch), a terminal condition (at the horizon's end the ego can
+    still stop, braking at its bound, behind every mode ahead of it: RSS's
+    longitudinal distance with no response time), and a final check of the
+    returned plan (exact oriented boxes along the horizon, and the terminal
+    condition), which falls back to braking in the lane when no solved plan passes.
+    """
+
+    enabled: bool = True
+    prob_floor: float = 0.02  # [-] modes less likely than this are not guarded against
+    length: float = 5.0  # [m] body length of the ego and the agents (highway-env's Vehicle.LENGTH)
+    width: float = 2.0  # [m] body width
+    circles: int = 2  # circles per body in the solve's cover (radius covers a 1/circles slice of the box)
+    # [m] the footprint cost is zero while the covers are this far apart: a car in
+    # the next lane (centres 4 m apart) leaves them 0.8 m, so it costs nothing
+    clearance: float = 0.5
+    weight: float = 10.0  # weight of the footprint term in the objective
+    terminal: bool = True  # the RSS terminal condition (in the solve and in the check)
+    leader_brake: float = 5.0  # [m/s²] b_max: the braking the front car is assumed capable of
+    # [m] a mode counts as ahead in the ego's lane when the bodies overlap sideways
+    # within this (so a car ahead in the next lane does not)
+    lateral_margin: float = 0.3
+    check_margin: float = 0.0  # [m] the final check grows every body by this on each side
+
+    def check(self, path: str) -> None:
+        if not 0.0 <= self.prob_floor < 1.0:
+            raise ConfigError(f"{path}.prob_floor: expected a value in [0, 1), got {self.prob_floor}")
+        _positive(path, "length", self.length)
+        _positive(path, "width", self.width)
+        if not isinstance(self.circles, int) or isinstance(self.circles, bool) or self.circles < 1:
+            raise ConfigError(f"{path}.circles: expected an integer >= 1, got {self.circles!r}")
+        _positive(path, "clearance", self.clearance)
+        _positive(path, "weight", self.weight)
+        _positive(path, "leader_brake", self.leader_brake)
+        _non_negative(path, "lateral_margin", self.lateral_margin)
+        _non_negative(path, "check_margin", self.check_margin)
+
+
+@dataclass(frozen=True)
 class PlannerConfig:
     """Adam MPC on the control sequence (DESIGN.md items 10-11).
 
@@ -291,6 +335,7 @@ class PlannerConfig:
     compile: bool = False  # torch.compile the Adam step (eager stays the reference)
     objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
     chance: ChanceConfig = field(default_factory=ChanceConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def check(self, path: str) -> None:
         _positive(path, "iterations", self.iterations)

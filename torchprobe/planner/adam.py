@@ -16,7 +16,9 @@ import torch
 
 from ..config import PlannerConfig
 from ..costs.chance import ChanceTerm
+from ..costs.footprint import FootprintTerm
 from ..objective import Objective
+from ..safety.layer import agent_bodies, check_plans
 from ..scene import PreparedScene, prepare_scene, repeat_scene, with_reference
 from ..types import AgentReference, EgoState, GaussianMixture, ParticleBelief
 from .fallback import braking_plan
@@ -44,7 +46,14 @@ class PlanDiagnostics:
         constraint_violation: (B,) [m] largest chance-constraint violation (cc_mpc; zeros otherwise).
         history: (iterations, B) best objective so far per scene (min over its rows), per iteration.
         candidate_scores: (B, C) the selection score of each candidate reference (its best
-            guess's objective + selection cost + feasibility penalty; inf where non-finite).
+            guess's objective + selection cost + feasibility penalty; inf where non-finite,
+            or where none of its guesses passes the safety check).
+        safety_intervened: (B,) bool, no solved plan passed the safety check and the
+            braking fallback was returned instead.
+        safety_rejected: (B,) how many of the scene's solved rows failed the check.
+        safety_ok: (B,) bool, the returned plan passes the check (True with the layer off).
+        safety_margin: (B,) [m] smallest cover-to-cover margin of the returned plan to a
+            guarded mode (inf where none, or with the layer off).
     """
 
     terms: dict[str, Tensor]
@@ -58,6 +67,10 @@ class PlanDiagnostics:
     constraint_violation: Tensor
     history: Tensor = field(repr=False)
     candidate_scores: Optional[Tensor] = field(default=None, repr=False)
+    safety_intervened: Optional[Tensor] = None
+    safety_rejected: Optional[Tensor] = None
+    safety_ok: Optional[Tensor] = None
+    safety_margin: Optional[Tensor] = None
 
 
 @dataclass
@@ -74,6 +87,8 @@ def build_objective(cfg: PlannerConfig) -> Objective:
     obj = Objective.from_config(cfg.effective_objective())
     if cfg.name == "cc_mpc":
         obj.terms.append(ChanceTerm(1.0, cfg.chance))
+    if cfg.safety.enabled:
+        obj.terms.append(FootprintTerm(cfg.safety.weight, cfg.safety, brake=-cfg.accel_bounds[0]))
     return obj
 
 
@@ -152,6 +167,12 @@ class Planner:
             if candidate_cost is not None:
                 score = score + candidate_cost.to(score).repeat_interleave(G, dim=1).reshape(-1)
             score = torch.where(torch.isfinite(score), score, torch.full_like(score, math.inf))
+            brake = -cfg.accel_bounds[0]
+            if cfg.safety.enabled:  # a row that fails the final check is never chosen
+                check = check_plans(final.evaluation.states, rows.prediction, cfg.safety, brake, oc.dt,
+                                    aux.get("safety_bodies"))
+                score = torch.where(check.ok, score, torch.full_like(score, math.inf))
+                rejected = (~check.ok).view(B, C * G).sum(1)
             chosen = score.view(B, C * G).argmin(dim=1)
             cand_scores = score.view(B, C, G).amin(dim=2)
             pick = torch.arange(B, device=device) * (C * G) + chosen
@@ -168,8 +189,19 @@ class Planner:
 
             bad = ~(torch.isfinite(controls).flatten(1).all(1) & torch.isfinite(states).flatten(1).all(1)
                     & torch.isfinite(total))
+            decel = min(cfg.fallback_decel, brake)  # never beyond the control bounds
+            if cfg.safety.enabled:
+                unsafe = ~torch.isfinite(score.view(B, C * G).amin(1)) & ~bad
+                controls, states, intervened, ok, margin = self._safety_fallback(
+                    scene, controls, states, unsafe, check.ok[pick], check.min_margin[pick], decel, brake)
+                bad = bad & ~intervened
+            else:
+                intervened = torch.zeros(B, dtype=torch.bool, device=device)
+                rejected = torch.zeros(B, dtype=torch.long, device=device)
+                ok = torch.ones(B, dtype=torch.bool, device=device)
+                margin = torch.full((B,), math.inf, dtype=dtype, device=device)
             if bool(bad.any()):
-                fb_u, fb_x = braking_plan(scene.state0, T, oc.dt, cfg.fallback_decel)
+                fb_u, fb_x = braking_plan(scene.state0, T, oc.dt, decel)
                 controls = torch.where(bad[:, None, None], fb_u, controls)
                 states = torch.where(bad[:, None, None], fb_x, states)
             hist = history.view(-1, B, C * G).amin(dim=2) if history.numel() else history
@@ -177,7 +209,30 @@ class Planner:
         return PlanResult(controls=controls, states=states, diagnostics=PlanDiagnostics(
             terms=terms, total=total, info_per_agent=info, risk=risk, iterations=iters[pick],
             converged=converged[pick], fell_back=bad, chosen=chosen, constraint_violation=violation, history=hist,
-            candidate_scores=cand_scores))
+            candidate_scores=cand_scores, safety_intervened=intervened, safety_rejected=rejected, safety_ok=ok,
+            safety_margin=margin))
+
+    def _safety_fallback(self, scene: PreparedScene, controls: Tensor, states: Tensor, unsafe: Tensor,
+                         ok: Tensor, margin: Tensor, decel: float, brake: float):
+        """Where no solved plan passed the check (``unsafe`` (B,)), brake straight
+        ahead: at ``decel`` if that passes the check, else at the braking bound.
+        Returns controls, states, intervened (B,), ok (B,), margin (B,) of what is returned."""
+        if not bool(unsafe.any()):
+            return controls, states, unsafe, ok, margin
+        cfg, T, dt = self.cfg, scene.horizon, scene.cfg.dt
+        bodies = agent_bodies(scene.prediction.means, cfg.safety, dt)
+        left = unsafe
+        for d in sorted({decel, brake}):
+            fb_u, fb_x = braking_plan(scene.state0, T, dt, d)
+            fb = check_plans(fb_x, scene.prediction, cfg.safety, brake, dt, bodies)
+            # the gentler braking where it passes; the bound wherever nothing gentler did
+            use = left & (fb.ok | (d >= brake))
+            controls = torch.where(use[:, None, None], fb_u, controls)
+            states = torch.where(use[:, None, None], fb_x, states)
+            ok = torch.where(use, fb.ok, ok)
+            margin = torch.where(use, fb.min_margin, margin)
+            left = left & ~use
+        return controls, states, unsafe, ok, margin
 
     # ------------------------------------------------------------------ solver
 
@@ -240,6 +295,8 @@ class Planner:
         active = torch.ones(R, dtype=torch.bool, device=z.device)
         iters = torch.zeros(R, dtype=torch.long, device=z.device)
         aux: dict = {}
+        if cfg.safety.enabled:  # the agents' bodies do not depend on the plan: once per solve
+            aux["safety_bodies"] = agent_bodies(rows.prediction.means, cfg.safety, rows.cfg.dt)
         chance = cfg.name == "cc_mpc"
         if chance:  # what the chance constraints read of the agents does not depend on the plan: once per solve
             from ..chance import agent_circles, covariance_entries
