@@ -33,6 +33,10 @@ def _row(planner: str, seed: int) -> dict:
         "mean_speed": 7.0 + 0.01 * seed + 0.1 * off * (seed % 3),
         "mean_jerk": 0.4 + 0.02 * seed + 0.2 * off * (1 + 0.03 * seed),
         "mean_angular_jerk": 0.05 + 0.001 * seed,
+        "min_gap": 1.5 + 0.1 * seed - off * (1 + 0.01 * seed * seed),
+        # never closing in (inf) is written as None, like NaN: every fourth seed
+        "min_ttc": (2.0 + 0.2 * seed - off * (1 + 0.03 * seed)) if seed % 4 else None,
+        "safety_interventions": seed % 3 + int(10 * off),
         "fallbacks": 0, "planner_ms": 12.0, "agent_phi": [[0.1, 0.2, 0.3]],
     }
 
@@ -82,7 +86,7 @@ def test_paired_tests_match_scipy(table, rows):
         a_only = SUCCESSES["probing"] - SUCCESSES[b]
         assert (t.a_only, t.b_only, t.n_pairs) == (a_only, 0, SEEDS)
         assert t.p == pytest.approx(st.binomtest(a_only, a_only, 0.5).pvalue)
-        for key in ("time_to_merge", "gap_ahead", "mean_jerk"):
+        for key in ("time_to_merge", "gap_ahead", "mean_jerk", "min_gap", "min_ttc"):
             xa, xb = _by(rows, "probing", key), _by(rows, b, key)
             d = [x - y for x, y in zip(xa, xb) if x is not None and y is not None]
             t = table.paired[(b, key)]
@@ -91,6 +95,25 @@ def test_paired_tests_match_scipy(table, rows):
             assert t.difference == pytest.approx(sum(d) / len(d))
     assert ("probing", "success") not in table.paired
     assert table.unmatched == {"cc_mpc": (0, 0), "no_probing": (0, 0)}
+
+
+def test_safety_rows(table, rows):
+    keys = [m.key for m in LANE_CHANGE_METRICS]
+    assert keys[-3:] == ["min_gap", "min_ttc", "safety_interventions"]
+    assert [m.key for m in INTERSECTION_METRICS][-3:] == keys[-3:]
+    for p in SUCCESSES:
+        for key in keys[-3:]:
+            vals = [v for v in _by(rows, p, key) if v is not None]
+            s = table.cells[(p, key)]
+            assert s.n == len(vals) == (15 if key == "min_ttc" else SEEDS)  # min_ttc: seeds 0, 4, ... left out
+            assert (s.mean, s.lo, s.hi) == stats.mean_interval(vals, resamples=R)
+    assert table.cells[("cc_mpc", "safety_interventions")].mean == pytest.approx(7 + 19 / 20)
+    md = table.to_markdown()
+    for title in ("| Min gap (m) ↑ |", "| Min TTC (s) ↑ |", "| Safety interventions / episode ↓ |"):
+        assert md.count(title) == 2, title  # the main table and the paired tests
+    t = table.paired[("cc_mpc", "safety_interventions")]
+    assert t.test == "wilcoxon" and t.n_pairs == SEEDS and t.difference == pytest.approx(-7.0)
+    assert "min TTC: episodes that closed in on an agent" in md
 
 
 def test_markdown_content_and_determinism(table, rows):

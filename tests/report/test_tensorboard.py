@@ -77,8 +77,15 @@ def test_scalars(results, dashboard):
         for t in ("eval/success", "eval/collision", "eval/success_rate", "eval/mean_speed", "planner/fallbacks",
                   "planner/planner_ms", "timing/planner_ms", "timing/plan_s", "timing/sim_s", f"planner/a/{EP}",
                   f"planner/omega/{EP}", f"planner/candidate/{EP}", f"belief/phi_hat/agent0/phi2/{EP}",
-                  f"predictor/probs/agent0/mode1/{EP}"):
+                  f"predictor/probs/agent0/mode1/{EP}", "eval/min_gap", "planner/safety_interventions",
+                  f"planner/safety_intervened/{EP}"):
             assert t in tags, t
+        assert acc.Scalars("eval/min_gap")[0].value == pytest.approx(r.min_gap, rel=1e-6)
+        assert acc.Scalars("planner/safety_interventions")[0].value == r.safety_interventions
+        # inf (never closing in) is left out, like NaN
+        assert ("eval/min_ttc" in tags) == np.isfinite(r.min_ttc)
+        if np.isfinite(r.min_ttc):
+            assert acc.Scalars("eval/min_ttc")[0].value == pytest.approx(r.min_ttc, rel=1e-6)
         (ev,) = acc.Scalars("eval/success")
         assert ev.step == 0 and ev.value == float(r.success)
         assert acc.Scalars("eval/mean_speed")[0].value == pytest.approx(r.mean_speed, rel=1e-6)

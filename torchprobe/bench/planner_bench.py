@@ -276,6 +276,41 @@ def measure_latency(planner_name: str = "probing", repeats: int = 100, warmup: i
     }
 
 
+def measure_safety_cost(planner_name: str = "probing", repeats: int = 40, batch_sizes: Sequence[int] = (1, 64),
+                        seed: int = 0) -> dict:
+    """The safety layer's share of a replan: the same scenes planned with the layer
+    on and off, alternating call by call (so that load drifts hit both alike).
+
+    Returns per batch size the median plan time with and without the layer [ms] and
+    their ratio (on / off), and the median of the per-pair ratios.
+    """
+    from ..config import SafetyConfig
+    from ..planner import Planner
+    from ..synthetic import random_scene
+
+    on = Planner(_planner_config(planner_name))
+    off = Planner(_planner_config(planner_name, safety=SafetyConfig(enabled=False)))
+    kw = dict(num_agents=LATENCY_AGENTS, num_modes=NUM_MODES, horizon=HORIZON, num_particles=LATENCY_PARTICLES)
+    rows = []
+    for B in batch_sizes:
+        n = max(3, repeats if B == 1 else repeats // 8)
+        scenes = [random_scene(B, seed=seed + i, **kw) for i in range(n + 2)]
+        for sc in scenes[:2]:  # warm-up, excluded
+            _timed_plan(on, sc), _timed_plan(off, sc)
+        t_on, t_off = [], []
+        for i, sc in enumerate(scenes[2:]):
+            first, second = (on, off) if i % 2 == 0 else (off, on)
+            ta, _ = _timed_plan(first, sc)
+            tb, _ = _timed_plan(second, sc)
+            t_on.append(ta if first is on else tb)
+            t_off.append(tb if first is on else ta)
+        m_on, m_off = statistics.median(t_on), statistics.median(t_off)
+        rows.append({"B": B, "repeats": n, "on_ms": 1e3 * m_on, "off_ms": 1e3 * m_off, "ratio": m_on / m_off,
+                     "pair_ratio_median": statistics.median(a / b for a, b in zip(t_on, t_off))})
+    return {"planner": planner_name, "N": LATENCY_AGENTS, "K": NUM_MODES, "M": LATENCY_PARTICLES, "T": HORIZON,
+            "rows": rows}
+
+
 # --------------------------------------------------------------------------- throughput (worker side)
 
 
@@ -567,6 +602,12 @@ def run_benchmark(planner: str = "probing", quick: bool = False, compile_: bool 
     results["latency"] = measure_latency(planner, latency_repeats, compile_=compile_)
     results["latency"]["section_s"] = time.perf_counter() - t0
 
+    say("safety layer: on vs off")
+    t0 = time.perf_counter()
+    results["safety"] = measure_safety_cost(planner, max(latency_repeats // 2, 5),
+                                            batch_sizes=(1, 16) if quick else (1, 64))
+    results["safety"]["section_s"] = time.perf_counter() - t0
+
     rows = []
     t0 = time.perf_counter()
     for n in agents:
@@ -707,6 +748,19 @@ def format_report(r: dict) -> str:
     if lat.get("cpu_per_wall") is not None and lat["cpu_per_wall"] < 0.8 * (h["torch_threads"] or 1):
         L += ["**Other load competed during the latency repeats (CPU s / wall s below 80 % of the thread count).**",
               ""]
+
+    sf = r.get("safety")
+    if sf:
+        L += ["### Safety layer: its share of a replan",
+              "",
+              f"The same random scenes (N={sf['N']}, K={sf['K']}, M={sf['M']}, T={sf['T']}) planned with the layer "
+              f"on and off, alternating call by call; medians.",
+              "",
+              "| B | repeats | layer on [ms] | layer off [ms] | on / off | median per-pair ratio |",
+              "|---:|---:|---:|---:|---:|---:|"]
+        L += [f"| {x['B']} | {x['repeats']} | {x['on_ms']:.2f} | {x['off_ms']:.2f} | {x['ratio']:.3f} "
+              f"| {x['pair_ratio_median']:.3f} |" for x in sf["rows"]]
+        L += [""]
 
     L += ["### Throughput and peak memory",
           "",

@@ -51,18 +51,22 @@ _COLLISION = Metric("collision", "Collision", "rate", "", False)
 _SPEED = Metric("mean_speed", "Velocity", "mean", "m/s", True)
 _JERK = Metric("mean_jerk", "Longitudinal jerk", "mean", "m/s³", False)
 _ANG_JERK = Metric("mean_angular_jerk", "Angular jerk", "mean", "rad/s²", False, 3)
+# closest approach of the bodies, soonest time to collision, and how often the safety layer braked
+_SAFETY = (Metric("min_gap", "Min gap", "mean", "m", True),
+           Metric("min_ttc", "Min TTC", "mean", "s", True),
+           Metric("safety_interventions", "Safety interventions / episode", "mean", "", False))
 
 LANE_CHANGE_METRICS: tuple[Metric, ...] = (
     _SUCCESS, _COLLISION,
     Metric("time_to_merge", "Time to merge", "mean", "s", False),
     Metric("gap_ahead", "Gap to vehicle ahead", "mean", "m", True),
     Metric("gap_behind", "Gap to vehicle behind", "mean", "m", True),
-    _SPEED, _JERK, _ANG_JERK,
+    _SPEED, _JERK, _ANG_JERK, *_SAFETY,
 )
 INTERSECTION_METRICS: tuple[Metric, ...] = (
     _SUCCESS, _COLLISION,
     Metric("time_to_cross", "Time to cross", "mean", "s", False),
-    _SPEED, _JERK, _ANG_JERK,
+    _SPEED, _JERK, _ANG_JERK, *_SAFETY,
 )
 
 Summary = Union[stats.RateSummary, stats.MeanSummary]
@@ -143,7 +147,8 @@ class EvalTable:
         ci = (f"bootstrap BCa ({self.resamples} resamples, seed {self.seed})" if self.method == "bootstrap"
               else "Student t")
         text = (f"Episodes: {ns}. Rates: Wilson score {c} CI. Means: {ci} {c} CI over the episodes where "
-                f"the value is defined (times and gaps: episodes that merged/crossed).")
+                f"the value is defined (times and gaps: episodes that merged/crossed; min TTC: episodes that "
+                f"closed in on an agent).")
         if self.baselines:
             um = "; ".join(f"{b} {self.unmatched.get(b, (0, 0))[0]}/{self.unmatched.get(b, (0, 0))[1]}"
                            for b in self.baselines)

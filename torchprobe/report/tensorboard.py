@@ -11,15 +11,20 @@ trailing "vehicle 1"; φ components are named as in the paper, phi1 speed,
 phi2 safety, phi3 path weight):
 
 - ``eval/<metric>`` per episode (global step = episode index within the
-  planner; NaN values, e.g. time_to_merge without a merge, are left out),
+  planner; NaN and inf values, e.g. time_to_merge without a merge or min_ttc
+  of an episode that never closed in on an agent, are left out; min_gap and
+  min_ttc are the body gap and time to collision of
+  :mod:`torchprobe.runner.metrics`),
   ``eval/success_rate`` / ``eval/collision_rate`` over the episodes so far;
   figures ``eval/trajectory/{ep}``; videos ``eval/video/{ep}`` (animated GIF)
   and ``eval/video/{ep}/frames`` (a few still frames); with ``table_rows`` in
   the root run ``eval/table`` (text) and ``eval/metric_bars`` (figure).
-- ``planner/fallbacks``, ``planner/constraint_violation``, ``planner/planner_ms``
-  per episode; per control step of recorded episodes ``planner/a/{ep}`` [m/s²],
-  ``planner/omega/{ep}`` [rad/s], ``planner/candidate/{ep}``,
-  ``planner/fell_back/{ep}``, ``planner/info/agent{i}/{ep}``.
+- ``planner/fallbacks``, ``planner/safety_interventions`` (steps the safety
+  layer's braking fallback was used), ``planner/constraint_violation``,
+  ``planner/planner_ms`` per episode; per control step of recorded episodes
+  ``planner/a/{ep}`` [m/s²], ``planner/omega/{ep}`` [rad/s],
+  ``planner/candidate/{ep}``, ``planner/fell_back/{ep}``,
+  ``planner/safety_intervened/{ep}``, ``planner/info/agent{i}/{ep}``.
 - ``belief/agent{i}/phi{d}/{ep}`` weighted particle histograms per step,
   ``belief/phi_hat/agent{i}/phi{d}/{ep}`` posterior means per step,
   ``belief/phi2/{ep}`` (paper Fig. 4); per episode ``belief/final_phi2/agent{i}``
@@ -47,9 +52,11 @@ import numpy as np
 from . import video as _video
 
 EVAL_SCALARS = ("success", "collision", "time_to_merge", "time_to_cross", "gap_ahead", "gap_behind",
-                "mean_speed", "mean_jerk", "mean_angular_jerk", "min_distance", "duration")
+                "mean_speed", "mean_jerk", "mean_angular_jerk", "min_distance", "min_gap", "min_ttc", "duration")
+PLANNER_SCALARS = ("fallbacks", "safety_interventions", "constraint_violation", "planner_ms")
 HPARAM_METRICS = ("time_to_merge", "time_to_cross", "gap_ahead", "gap_behind", "mean_speed", "mean_jerk",
-                  "mean_angular_jerk", "min_distance", "fallbacks", "constraint_violation", "planner_ms")
+                  "mean_angular_jerk", "min_distance", "min_gap", "min_ttc", "fallbacks", "safety_interventions",
+                  "constraint_violation", "planner_ms")
 
 
 @dataclass
@@ -189,7 +196,7 @@ def _log_episodes(w, results: Sequence) -> None:
         coll += bool(r.collision)
         w.add_scalar("eval/success_rate", succ / (idx + 1), idx)
         w.add_scalar("eval/collision_rate", coll / (idx + 1), idx)
-        for k in ("fallbacks", "constraint_violation", "planner_ms"):
+        for k in PLANNER_SCALARS:
             v = _finite(getattr(r, k, None))
             if v is not None:
                 w.add_scalar(f"planner/{k}", v, idx)
@@ -242,6 +249,8 @@ def _log_steps(w, r, ep: str, hist_every: Optional[int], figures) -> None:
         w.add_scalar(f"planner/candidate/{ep}", int(c), s)
     for s, fb in enumerate(np.asarray(traj.get("fell_back", []), dtype=float).reshape(-1)):
         w.add_scalar(f"planner/fell_back/{ep}", fb, s)
+    for s, si in enumerate(np.asarray(traj.get("safety_intervened", []), dtype=float).reshape(-1)):
+        w.add_scalar(f"planner/safety_intervened/{ep}", si, s)
     info = traj.get("info")
     if info is not None:
         for (s, i), v in np.ndenumerate(np.asarray(info, dtype=float)):

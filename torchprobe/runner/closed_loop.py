@@ -112,6 +112,7 @@ class _Episode:
     crashed: list
     controls: list
     fell_back: list
+    safety_intervened: list
     candidate: list
     info: list
     violation: list
@@ -124,6 +125,7 @@ class _Episode:
     terminated: bool = False
     truncated: bool = False
     fallbacks: int = 0
+    safety_interventions: int = 0
     merged_at: Optional[int] = None
     route: Optional[np.ndarray] = None  # (P, 2) the ego's route (intersection scenes), else None
 
@@ -242,8 +244,8 @@ class ClosedLoop:
                 generator=torch.Generator(device=self.device).manual_seed(seed), v_bar=v_bar,
                 lane_y=lane_y, origin_y=origin_y, lane_width=width,
                 vehicle_length=float(u.vehicle.LENGTH), num_agents=n,
-                ego=[], agents=[], in_lane=[], crashed=[], controls=[], fell_back=[], candidate=[], info=[],
-                violation=[], phi=[], extra={k: [] for k in _RECORDED},
+                ego=[], agents=[], in_lane=[], crashed=[], controls=[], fell_back=[], safety_intervened=[],
+                candidate=[], info=[], violation=[], phi=[], extra={k: [] for k in _RECORDED},
                 agent_phi=np.array(info["agent_phi"]), agent_defensive=np.array(info["agent_defensive"]),
                 route=route)
             self._record_info(ep, info, N)
@@ -395,6 +397,9 @@ class ClosedLoop:
 
         controls, states = result.controls.detach(), result.states.detach()
         fell_back = result.diagnostics.fell_back.detach().cpu().numpy().astype(bool).copy()
+        si = result.diagnostics.safety_intervened  # None: a planner without the safety layer
+        intervened = (np.zeros(len(eps), dtype=bool) if si is None
+                      else si.detach().cpu().numpy().astype(bool).reshape(len(eps)))
         bad = ~(torch.isfinite(controls).flatten(1).all(1) & torch.isfinite(states).flatten(1).all(1))
         if bool(bad.any()):  # never send NaN, even if the planner did not flag it
             fb_u, fb_x = braking_plan(obs.ego, T, dt, self.cfg.fallback_decel)
@@ -427,9 +432,11 @@ class ClosedLoop:
             _, _, term, trunc, inf = ep.env.step(action)
             ep.steps += 1
             ep.fallbacks += int(fell_back[i])
+            ep.safety_interventions += int(intervened[i])
             self._record_info(ep, inf, self._num_agents)
             ep.controls.append(np.array([a, w]))
             ep.fell_back.append(bool(fell_back[i]))
+            ep.safety_intervened.append(bool(intervened[i]))
             ep.candidate.append(int(chosen[i]))
             ep.info.append(info[i])
             ep.violation.append(float(violation[i]))
@@ -493,6 +500,7 @@ class ClosedLoop:
                             controls=np.stack(ep.controls) if S else np.zeros((0, 2)),
                             in_target_lane=np.array(ep.in_lane), crashed=np.array(ep.crashed, dtype=bool),
                             fell_back=np.array(ep.fell_back, dtype=bool),
+                            safety_intervened=np.array(ep.safety_intervened, dtype=bool),
                             info=np.stack(ep.info)[:, : ep.num_agents] if S else np.zeros((0, ep.num_agents)))
                 n = ep.num_agents
                 for k, v in ep.extra.items():
@@ -507,7 +515,8 @@ class ClosedLoop:
                 time_to_merge=m["time_to_merge"], time_to_cross=m["time_to_cross"], merge_step=m["merge_step"], gap_ahead=m["gap_ahead"],
                 gap_behind=m["gap_behind"], merged_ahead_of=m["merged_ahead_of"], merged_behind=m["merged_behind"],
                 mean_speed=m["mean_speed"], mean_jerk=m["mean_jerk"], mean_angular_jerk=m["mean_angular_jerk"],
-                min_distance=m["min_distance"], fallbacks=ep.fallbacks,
+                min_distance=m["min_distance"], min_gap=m["min_gap"], min_ttc=m["min_ttc"], fallbacks=ep.fallbacks,
+                safety_interventions=ep.safety_interventions,
                 constraint_violation=max(ep.violation, default=0.0), planner_ms=ms, wall_s=wall,
                 agent_phi=ep.agent_phi, agent_defensive=ep.agent_defensive, phi_mean=phi, phi2_ranking=ranking,
                 candidate=np.array(ep.candidate, dtype=int), dt=self.objective.dt, target_lane_y=ep.lane_y,

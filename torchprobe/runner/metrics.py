@@ -27,6 +27,20 @@ Definitions:
   mean_angular_jerk [rad/s²]: the same for the executed yaw rate Δθ/dt (heading
   differences wrapped). Pass ``controls (S, 2)`` to use commanded values instead.
 - min_distance [m]: smallest centre-to-centre distance to any real agent.
+- min_gap [m]: smallest exact distance between the ego's body and any real
+  agent's body over steps 0..S, both oriented boxes ``vehicle_length`` x
+  :data:`VEHICLE_WIDTH` at their poses (0 where they overlap); NaN without a
+  real agent. Agents that have left the scene (non-finite rows) are skipped.
+- min_ttc [s]: smallest time to collision over steps 0..S and real agents:
+  the box gap over the closing speed along the line of centres,
+  ``-d|p_i - p_ego|/dt = -(p_i - p_ego)·(v_i - v_ego) / |p_i - p_ego|`` with
+  v = speed (cos heading, sin heading) at that step, taken only where the
+  closing speed exceeds :data:`MIN_CLOSING_SPEED`; 0 where the boxes overlap
+  (whatever the closing speed); inf where no pair is ever closing; NaN without
+  a real agent. A results line stores inf as null (JSON has no inf), and
+  :func:`result_from_dict` reads a null ``min_ttc`` back as inf where
+  ``min_gap`` is finite (there were agents) and as NaN otherwise, so the
+  round trip is exact.
 """
 from __future__ import annotations
 
@@ -35,6 +49,15 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Optional
 
 import numpy as np
+import torch
+
+from ..safety.geometry import box_distance
+
+#: [m] body width of every vehicle (highway-env's Vehicle.WIDTH).
+VEHICLE_WIDTH = 2.0
+#: [m/s] closing speeds up to this do not count towards min_ttc (near-parallel
+#: traffic would give huge, meaningless times).
+MIN_CLOSING_SPEED = 0.1
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -78,6 +101,33 @@ def merge_gaps(ego: np.ndarray, agents: np.ndarray, agent_mask: np.ndarray, targ
     return gap_a, gap_b, ia, ib
 
 
+def _velocity(x: torch.Tensor) -> torch.Tensor:
+    """(P, 2) velocity vectors speed (cos heading, sin heading) of states (P, 4)."""
+    return x[:, 3:4] * torch.stack([torch.cos(x[:, 2]), torch.sin(x[:, 2])], -1)
+
+
+def safety_metrics(ego: np.ndarray, agents: np.ndarray, agent_mask: np.ndarray, vehicle_length: float = 5.0,
+                   vehicle_width: float = VEHICLE_WIDTH) -> tuple[float, float]:
+    """(min_gap [m], min_ttc [s]) of the module docstring from ego (S+1, 4),
+    agents (S+1, N, 4) and agent_mask (N,)."""
+    ego = np.asarray(ego, float)
+    agents = np.asarray(agents, float).reshape(ego.shape[0], -1, 4)
+    mask = np.asarray(agent_mask, bool).reshape(-1)
+    # only real, present pairs: a NaN pose would read as an overlap in the box test
+    valid = mask[None, :] & np.isfinite(agents).all(-1) & np.isfinite(ego).all(-1)[:, None]
+    s_idx, n_idx = np.nonzero(valid)
+    if s_idx.size == 0:
+        return math.nan, math.nan
+    a = torch.as_tensor(agents[s_idx, n_idx], dtype=torch.float64)  # (P, 4) one row per (step, agent) pair
+    e = torch.as_tensor(ego[s_idx], dtype=torch.float64)
+    gap = box_distance(e[:, :2], e[:, 2], a[:, :2], a[:, 2], vehicle_length, vehicle_width)
+    rel_p = a[:, :2] - e[:, :2]
+    closing = -(rel_p * (_velocity(a) - _velocity(e))).sum(-1) / rel_p.norm(dim=-1).clamp_min(1e-9)
+    ttc = torch.where(closing > MIN_CLOSING_SPEED, gap / closing, torch.full_like(gap, math.inf))
+    ttc = torch.where(gap <= 0.0, torch.zeros_like(ttc), ttc)
+    return float(gap.min()), float(ttc.min())
+
+
 def episode_metrics(ego: np.ndarray, agents: np.ndarray, agent_mask: np.ndarray, in_target_lane: np.ndarray,
                     crashed: np.ndarray, dt: float, target_lane_y: float, lane_width: float = 4.0,
                     vehicle_length: float = 5.0, controls: Optional[np.ndarray] = None,
@@ -116,6 +166,7 @@ def episode_metrics(ego: np.ndarray, agents: np.ndarray, agent_mask: np.ndarray,
         out["min_distance"] = float(np.nanmin(d))
     else:
         out["min_distance"] = math.nan
+    out["min_gap"], out["min_ttc"] = safety_metrics(ego, agents, agent_mask, vehicle_length)
     return out
 
 
@@ -145,6 +196,11 @@ class EpisodeResult:
         steps: control steps taken (S); duration [s] = S dt; terminated (crash),
             truncated (time ran out, or the runner's ``max_steps``).
         fallbacks: planner steps that fell back to the braking plan.
+        min_gap: [m], min_ttc: [s] (see the module docstring; NaN in lines
+            written before they existed).
+        safety_interventions: control steps at which the planner's safety layer
+            returned its braking fallback (no solved plan passed the final check;
+            ``PlanDiagnostics.safety_intervened``); 0 for planners without one.
         constraint_violation: [m] largest chance-constraint violation of the chosen
             plans over the episode (cc_mpc; 0 for the other planners).
         planner_ms: mean wall time of the batched planner call per step [ms]
@@ -164,7 +220,8 @@ class EpisodeResult:
         timing: wall time [s] of that whole batch by stage: observe_s, belief_s,
             predict_s, plan_s (reference + planner), sim_s (env steps, rendering).
         trajectory: with ``record``: ego (S+1, 4), agents (S+1, N, 4), controls (S, 2)
-            [a, ω] sent, in_target_lane (S+1,), crashed (S+1,), fell_back (S,), info (S, N) Info^i
+            [a, ω] sent, in_target_lane (S+1,), crashed (S+1,), fell_back (S,),
+            safety_intervened (S,), info (S, N) Info^i
             of the chosen plans, risk (S, N, K) each mode's peak risk along the chosen
             plan, probs (S, N, K), pred_means (S, N, K, T, 2), pred_covs (S, N, K, T, 2, 2)
             the predictions, plan (S, T+1, 4) the chosen plans, particles
@@ -206,6 +263,9 @@ class EpisodeResult:
     target_lane_y: float = math.nan
     origin_lane_y: float = math.nan
     lane_width: float = math.nan
+    min_gap: float = math.nan
+    min_ttc: float = math.nan
+    safety_interventions: int = 0
     batch_id: str = ""
     timing: dict = field(default_factory=dict)
     trajectory: Optional[dict] = field(default=None, repr=False)
@@ -235,7 +295,8 @@ _ARRAY_FIELDS = {"agent_phi": float, "agent_defensive": bool, "phi_mean": float,
 
 def result_from_dict(d: dict) -> EpisodeResult:
     """An :class:`EpisodeResult` from a results line (:meth:`EpisodeResult.to_dict`):
-    arrays back to numpy, None back to NaN for float metrics; unknown keys are
+    arrays back to numpy, None back to NaN for float metrics (``min_ttc``: to inf
+    where ``min_gap`` is finite, see the module docstring); unknown keys are
     ignored (lines written by newer versions), missing optional ones defaulted."""
     kw = {}
     for f in fields(EpisodeResult):
@@ -248,4 +309,6 @@ def result_from_dict(d: dict) -> EpisodeResult:
         elif v is None and f.type in ("float", float):
             v = math.nan
         kw[f.name] = v
+    if d.get("min_ttc", 0.0) is None and math.isfinite(kw.get("min_gap", math.nan)):
+        kw["min_ttc"] = math.inf  # an agent was there but never closing in
     return EpisodeResult(**kw)

@@ -1,0 +1,168 @@
+"""The safety layer's margins, barrier and final check against written-out
+references; the planner's use of it (chosen plans never overlap a guarded mode,
+batched = one scene at a time, the fallback within the control bounds)."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchprobe.config import PlannerConfig, SafetyConfig
+from torchprobe.planner import Planner
+from torchprobe.safety.geometry import boxes_overlap
+from torchprobe.safety.layer import (agent_bodies, barrier, check_plans, cover_radius, footprint_margins,
+                                     guarded_modes, rss_margins)
+from torchprobe.synthetic import lane_scene, random_scene
+from torchprobe.types import EgoState, GaussianMixture
+
+CFG = SafetyConfig()
+
+
+def test_cover_circles_contain_the_box():
+    r = cover_radius(CFG)
+    # every point of the 5 x 2 box is within r of one of the two centres at ±1.25 m
+    xs, ys = np.meshgrid(np.linspace(-2.5, 2.5, 101), np.linspace(-1, 1, 41))
+    d = np.minimum(np.hypot(xs - 1.25, ys), np.hypot(xs + 1.25, ys))
+    assert d.max() <= r + 1e-12
+
+
+def test_barrier_values_continuity_and_gradient():
+    c0 = 0.5
+    g = torch.tensor([1.0, 0.5, 0.25, 0.05], dtype=torch.float64)
+    want = [0.0, 0.0, 1.0, 81.0]  # (c0/g - 1)² inside (0.1 c0, c0)
+    assert torch.allclose(barrier(g, c0), torch.tensor(want, dtype=torch.float64))
+    # value and slope continuous across 0.1 c0 (the quadratic extension) and c0
+    for at in (0.05, 0.5):
+        lo = torch.tensor(at - 1e-7, dtype=torch.float64, requires_grad=True)
+        hi = torch.tensor(at + 1e-7, dtype=torch.float64, requires_grad=True)
+        (gl,), (gh,) = (torch.autograd.grad(barrier(x, c0), x) for x in (lo, hi))
+        assert abs(float((barrier(lo, c0) - barrier(hi, c0)).detach())) < 1e-3
+        assert abs(float(gl - gh)) < 1e-2 * max(1.0, abs(float(gl)))
+    # monotone decreasing, finite below contact
+    xs = torch.linspace(-2, 1, 301, dtype=torch.float64)
+    v = barrier(xs, c0)
+    assert torch.isfinite(v).all() and (v[1:] <= v[:-1]).all()
+    x = torch.tensor([-0.3, 0.02, 0.1, 0.3, 0.7], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: barrier(t, c0), (x,))
+
+
+def _loop_footprint(ego, means, cfg):
+    """Circle-pair margins by explicit loops (one pair, one step at a time)."""
+    B, N, K, T, _ = means.shape
+    r = cover_radius(cfg)
+    out = np.zeros((B, N, K, T))
+    offs = [-1.25, 1.25]
+    for b in range(B):
+        for n in range(N):
+            for k in range(K):
+                for t in range(T):
+                    x, y, th = ego[b, t, :3]
+                    p = means[b, n, k]
+                    step = p[max(t, 1)] - p[max(t, 1) - 1]
+                    h = math.atan2(step[1], step[0])
+                    best = math.inf
+                    for oe in offs:
+                        e = (x + oe * math.cos(th), y + oe * math.sin(th))
+                        for oa in offs:
+                            a = (p[t, 0] + oa * math.cos(h), p[t, 1] + oa * math.sin(h))
+                            best = min(best, math.hypot(e[0] - a[0], e[1] - a[1]))
+                    out[b, n, k, t] = best - 2 * r
+    return out
+
+
+def test_footprint_margins_match_a_loop():
+    s = random_scene(3, num_agents=2, num_modes=2, horizon=6, dtype=torch.float64, seed=3)
+    means = s.prediction.means
+    ego = torch.cat([torch.randn(3, 6, 2, dtype=torch.float64) * 5 + torch.tensor([0.0, 4.0]),
+                     torch.rand(3, 6, 1, dtype=torch.float64), torch.full((3, 6, 1), 8.0, dtype=torch.float64)], -1)
+    got = footprint_margins(ego, agent_bodies(means, CFG, 0.1), CFG)
+    ref = _loop_footprint(ego.numpy(), means.numpy(), CFG)
+    assert np.allclose(got.numpy(), ref, atol=1e-9)
+
+
+def test_rss_margin_written_out():
+    # ego at 10 m/s behind a mode 30 m ahead at 4 m/s: d_min = 100/10 + 0.1*10 - 16/10
+    ego = torch.tensor([[[0.0, 0.0, 0.0, 10.0]]], dtype=torch.float64)
+    means = torch.tensor([30.0, 0.5], dtype=torch.float64).expand(1, 1, 1, 1, 2)
+    vel = torch.tensor([4.0, 0.0], dtype=torch.float64).expand(1, 1, 1, 1, 2)
+    g, ahead = rss_margins(ego, means, vel, CFG, brake=5.0, dt=0.1)
+    assert math.isclose(float(g), 30.0 - 5.0 - (10.0 + 1.0 - 1.6), abs_tol=1e-12)
+    assert bool(ahead)
+    # a car ahead in the next lane (4 m across) is not a leader
+    _, ahead = rss_margins(ego, means + torch.tensor([0.0, 3.5], dtype=torch.float64), vel, CFG, 5.0, 0.1)
+    assert not bool(ahead)
+
+
+def test_check_finds_a_plan_into_a_standing_car():
+    s = lane_scene([(20.0, 0.0, 0.0)], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.0, 10.0))
+    t = torch.arange(26, dtype=torch.float64) * 0.1
+    into = torch.stack([10.0 * t, 0 * t, 0 * t, torch.full_like(t, 10.0)], -1)[None]  # reaches x = 25 > 15
+    stop = torch.stack([torch.clamp(10.0 * t - 2.5 * t * t, max=10.0), 0 * t, 0 * t, (10 - 5 * t).clamp(0)], -1)[None]
+    beside = into + torch.tensor([0.0, 4.0, 0.0, 0.0], dtype=torch.float64)
+    res = check_plans(torch.cat([into, stop, beside]), GaussianMixture(*(x.expand(3, *x.shape[1:]) for x in (
+        s.prediction.means, s.prediction.covs, s.prediction.probs, s.prediction.mask))), CFG, 5.0, 0.1)
+    assert res.ok.tolist() == [False, True, True]
+    assert res.footprint_ok.tolist() == [False, True, True]
+    # a mode below the floor is not guarded
+    p = s.prediction
+    two = GaussianMixture(torch.cat([p.means, p.means + 100.0], 2), torch.cat([p.covs, p.covs], 2),
+                          torch.tensor([[[0.01, 0.99]]], dtype=torch.float64), p.mask)
+    assert bool(check_plans(into, two, CFG, 5.0, 0.1).ok)
+
+
+def _overlaps(states, pred, cfg):
+    """Exact box overlap of plans (B, T+1, 4) with every guarded moving mode."""
+    bodies = agent_bodies(pred.means, cfg, 0.1)
+    e = states[:, None, None, 1:]
+    hit = boxes_overlap(e[..., :2], e[..., 2], pred.means, bodies.heading, cfg.length, cfg.width)
+    return (hit & bodies.known & guarded_modes(pred.probs, pred.mask, cfg.prob_floor)[..., None]).flatten(1).any(1)
+
+
+@pytest.mark.parametrize("name", ["probing", "no_probing", "cc_mpc"])
+def test_chosen_plans_never_overlap_a_guarded_mode(name):
+    """Property: over random scenes the returned plan either passes the exact check
+    or is the braking fallback, flagged."""
+    cfg = PlannerConfig(name=name, iterations=15, guesses=("coast", "brake"))
+    planner = Planner(cfg)
+    flagged = 0
+    for seed in range(4):
+        s = random_scene(16, dtype=torch.float64, seed=seed)
+        r = planner.plan(s.ego, s.reference, s.prediction, s.belief, s.agents)
+        d = r.diagnostics
+        hit = _overlaps(r.states, s.prediction, cfg.safety)
+        assert not (hit & ~d.safety_intervened).any()
+        assert (d.safety_ok | d.safety_intervened).all()
+        u = r.controls[d.safety_intervened]
+        assert (u[..., 0] >= cfg.accel_bounds[0] - 1e-9).all() and (u[..., 1] == 0).all()
+        flagged += int(d.safety_intervened.sum())
+    assert flagged < 64 * 0.25  # the layer reshapes plans; it rarely has to take over
+
+
+def test_batched_equals_one_scene_at_a_time():
+    cfg = PlannerConfig(name="no_probing", iterations=10, guesses=("coast", "brake"))
+    planner = Planner(cfg)
+    s = random_scene(4, dtype=torch.float64, seed=7)
+    r = planner.plan(s.ego, s.reference, s.prediction, s.belief, s.agents)
+    for b in range(4):
+        one = planner.plan(EgoState(s.ego.state[b:b + 1]), s.reference[b:b + 1], GaussianMixture(s.prediction.means[b:b + 1],
+                                                                  s.prediction.covs[b:b + 1],
+                                                                  s.prediction.probs[b:b + 1],
+                                                                  s.prediction.mask[b:b + 1]))
+        assert torch.allclose(one.controls[0], r.controls[b], atol=1e-8)
+        assert bool(one.diagnostics.safety_intervened[0]) == bool(r.diagnostics.safety_intervened[b])
+        assert int(one.diagnostics.safety_rejected[0]) == int(r.diagnostics.safety_rejected[b])
+
+
+def test_fallback_brakes_within_the_bounds_and_layer_off_changes_nothing_else():
+    # a car predicted to drive into the ego from behind: no plan passes, the fallback brakes at most at the bound
+    s = lane_scene([(-6.0, 0.0, 25.0)], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.0, 5.0))
+    cfg = PlannerConfig(name="no_probing", iterations=5, fallback_decel=50.0)
+    r = Planner(cfg).plan(s.ego, s.reference, s.prediction)
+    assert bool(r.diagnostics.safety_intervened[0]) and not bool(r.diagnostics.safety_ok[0])
+    assert float(r.controls[..., 0].min()) >= cfg.accel_bounds[0]
+    off = dataclasses.replace(cfg, safety=SafetyConfig(enabled=False))
+    r = Planner(off).plan(s.ego, s.reference, s.prediction)
+    assert not bool(r.diagnostics.safety_intervened[0]) and bool(r.diagnostics.safety_ok[0])
