@@ -131,6 +131,113 @@ class ParticleKL(torch.autograd.Function):
         return grad, None, None, None, None, None
 
 
+def _barrier_and_slope(g: Tensor, c0: float) -> tuple[Tensor, Tensor]:
+    """:func:`torchprobe.safety.layer.barrier` and its derivative, elementwise."""
+    g0 = 0.1 * c0
+    gg = g.clamp(g0, c0)
+    q = c0 / gg - 1.0
+    f0, f1 = (c0 / g0 - 1.0) ** 2, -2.0 * (c0 / g0 - 1.0) * c0 / g0**2
+    f2 = 2.0 * c0**2 / g0**4 + 4.0 * (c0 / g0 - 1.0) * c0 / g0**3
+    b = (g0 - g).clamp_min(0.0)
+    below = g < g0
+    val = torch.where(below, f0 - f1 * b + 0.5 * f2 * b * b, q * q)
+    slope = torch.where(below, f1 - f2 * b, -2.0 * q * c0 / (gg * gg))
+    far = g >= c0
+    return val.masked_fill(far, 0.0), slope.masked_fill(far, 0.0)
+
+
+class FootprintBarrier(torch.autograd.Function):
+    """The safety layer's footprint cost (costs/footprint.py) with its analytic gradient.
+
+        cost = Σ_{n,k} guarded · [Σ_t f(g_t) + Σ_{s ∈ RSS steps} ahead · f(h_s)]
+
+    with f the barrier of :func:`torchprobe.safety.layer.barrier`, g the cover-to-
+    cover margins of :func:`~torchprobe.safety.layer.footprint_margins` and h the RSS
+    margins of :func:`~torchprobe.safety.layer.rss_margins` (reference: those plain-
+    torch functions; tests/test_fused.py compares values and gradients).
+
+    Inputs:
+        ego (B, T, 4) the plan's states at t = 1..T — the only input with a gradient;
+        centres (C, 2, B, N, K, T), extra (B, N, K, T) the agents' covers;
+        guarded (B, N, K) float 0/1; at (B, N, K, S, 2), velocity (B, N, K, S, 2) the
+        modes at the RSS steps ``steps`` (a tuple of S step indices, or () for none);
+        offsets (C,) the cover circles along a body; consts: radius sum 2r, clearance,
+        width + lateral margin, body length, b_min, b_max, dt.
+    Output: cost (B,).
+
+    Entries with a margin beyond the clearance cost nothing and get no gradient; when
+    no entry is within it the backward pass is a zero tensor.
+    """
+
+    @staticmethod
+    def forward(ego, centres, extra, guarded, at, velocity, offsets, steps, consts):
+        two_r, c0, lat_lim, length, brake, lead_brake, dt = consts
+        x, y, th = ego[..., 0], ego[..., 1], ego[..., 2]
+        cs, sn = torch.cos(th), torch.sin(th)
+        C = centres.shape[0]
+        # every ego circle against every agent circle on contiguous (B, N, K, T) planes,
+        # keeping the binding pair's difference and ego offset (a broadcast 7-d
+        # difference measured 15x slower)
+        d2 = bx = by = bo = None
+        for i in range(C):
+            o = float(offsets[i])
+            ex, ey = (x + o * cs)[:, None, None], (y + o * sn)[:, None, None]  # (B, 1, 1, T)
+            for j in range(C):
+                dx, dy = ex - centres[j, 0], ey - centres[j, 1]
+                dij = dx * dx + dy * dy
+                if d2 is None:
+                    d2, bx, by, bo = dij, dx, dy, torch.full_like(dij, o)
+                else:
+                    closer = dij < d2
+                    d2 = torch.where(closer, dij, d2)
+                    bx, by = torch.where(closer, dx, bx), torch.where(closer, dy, by)
+                    bo = torch.where(closer, o, bo)
+        dist = d2.clamp_min(1e-12).sqrt()
+        g = dist - two_r - extra
+        f, fp = _barrier_and_slope(g, c0)
+        w = guarded[..., None]
+        cost = (f * w).sum(dim=(1, 2, 3))
+        # dg/de: the unit vector of the binding pair, scaled by the barrier's slope; de/dθ = o (-sin, cos)
+        scale = fp * w / dist
+        sx, sy = scale * bx, scale * by
+        grad_th = (bo * (sy * cs[:, None, None] - sx * sn[:, None, None])).sum(dim=(1, 2))  # (B, T)
+        grad = torch.stack([sx.sum(dim=(1, 2)), sy.sum(dim=(1, 2)), grad_th, torch.zeros_like(grad_th)], -1)
+        if steps:
+            er = ego[:, list(steps)]  # (B, S, 4)
+            c, s = torch.cos(er[..., 2])[:, None, None], torch.sin(er[..., 2])[:, None, None]
+            d = at - er[:, None, None, :, :2]
+            lon = c * d[..., 0] + s * d[..., 1]
+            lat = -s * d[..., 0] + c * d[..., 1]
+            ahead = ((lon > 0) & (lat.abs() < lat_lim)).to(ego.dtype) * guarded[..., None]
+            v_e = er[..., 3].clamp_min(0.0)[:, None, None]
+            vf_raw = c * velocity[..., 0] + s * velocity[..., 1]
+            v_f = vf_raw.clamp_min(0.0)
+            dmin_raw = v_e * v_e / (2.0 * brake) + dt * v_e - v_f * v_f / (2.0 * lead_brake)
+            h = lon - length - dmin_raw.clamp_min(0.0)
+            fh, fph = _barrier_and_slope(h, c0)
+            cost = cost + (fh * ahead).sum(dim=(1, 2, 3))
+            k = fph * ahead  # (B, N, K, S)
+            on = (dmin_raw > 0).to(ego.dtype)
+            dvf_dth = (-s * velocity[..., 0] + c * velocity[..., 1]) * (vf_raw > 0).to(ego.dtype)
+            g_x = (-k * c).sum(dim=(1, 2))  # dlon/dpos = -(cos, sin)
+            g_y = (-k * s).sum(dim=(1, 2))
+            g_th = (k * (lat + on * v_f / lead_brake * dvf_dth)).sum(dim=(1, 2))
+            g_v = (-k * on * (v_e / brake + dt) * (v_e > 0).to(ego.dtype)).sum(dim=(1, 2))
+            extra_grad = torch.stack([g_x, g_y, g_th, g_v], -1)  # (B, S, 4)
+            grad = grad.index_add(1, torch.tensor([t % ego.shape[1] for t in steps], device=ego.device), extra_grad)
+        return cost, grad
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.mark_non_differentiable(output[1])
+        ctx.save_for_backward(output[1])
+
+    @staticmethod
+    def backward(ctx, g_cost, *unused):
+        (grad,) = ctx.saved_tensors
+        return g_cost[:, None, None] * grad, None, None, None, None, None, None, None, None
+
+
 def _ctx_style(fn: type) -> type:
     """The same Function in the ctx-style API. Used outside torch.func transforms
     because ``Function.apply`` with ``setup_context`` re-binds the arguments through
@@ -148,6 +255,7 @@ def _ctx_style(fn: type) -> type:
 
 _SafetyBarrierEager = _ctx_style(SafetyBarrier)
 _ParticleKLEager = _ctx_style(ParticleKL)
+_FootprintBarrierEager = _ctx_style(FootprintBarrier)
 
 
 def _functorch_active() -> bool:
@@ -167,3 +275,9 @@ def particle_kl(dist, static_logits, phi, log_weights, S, Cbar) -> Tensor:
     """:class:`ParticleKL`: returns KL (B, N, K)."""
     fn = ParticleKL if _functorch_active() else _ParticleKLEager
     return fn.apply(dist, static_logits, phi, log_weights, S, Cbar)[0]
+
+
+def footprint_barrier(ego, centres, extra, guarded, at, velocity, offsets, steps, consts) -> Tensor:
+    """:class:`FootprintBarrier`: returns cost (B,)."""
+    fn = FootprintBarrier if _functorch_active() else _FootprintBarrierEager
+    return fn.apply(ego, centres, extra, guarded, at, velocity, offsets, steps, consts)[0]

@@ -508,7 +508,7 @@ def compare_ipopt(num_scenes: int = 20, budgets: Optional[Sequence[int]] = None,
     """
     import torch
 
-    from ..config import BarrierConfig, ObjectiveConfig, PlannerConfig
+    from ..config import BarrierConfig, ObjectiveConfig, PlannerConfig, SafetyConfig
     from ..objective import Objective
     from ..planner import Planner
     from ..scene import prepare_scene
@@ -523,7 +523,8 @@ def compare_ipopt(num_scenes: int = 20, budgets: Optional[Sequence[int]] = None,
            "default_iterations": default_its, "ipopt_start": "zero controls", "by_beta": []}
     for beta in betas:
         obj_cfg = dataclasses.replace(ObjectiveConfig(), barrier=dataclasses.replace(BarrierConfig(), beta=beta))
-        base = PlannerConfig(name="no_probing", objective=obj_cfg)
+        # the problem IPOPT solves: the objective alone, without the safety layer's term and check
+        base = PlannerConfig(name="no_probing", objective=obj_cfg, safety=SafetyConfig(enabled=False))
         oc = base.effective_objective()
         objective = Objective.from_config(oc)
         prepared = [prepare_scene(sc.ego, sc.reference, sc.prediction, oc) for sc in scenes]

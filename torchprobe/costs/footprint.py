@@ -8,8 +8,11 @@ and leaves them in ``ev.aux["safety_bodies"]`` (computed here if absent).
 """
 from __future__ import annotations
 
+from ..chance import circle_offsets
 from ..config import SafetyConfig
-from ..safety.layer import RSS_STEPS, agent_bodies, barrier, footprint_margins, guarded_modes, rss_margins
+from ..fused import footprint_barrier
+from ..safety.layer import (RSS_STEPS, agent_bodies, barrier, cover_radius, footprint_margins, guarded_modes,
+                            rss_margins)
 from .base import CostTerm, Evaluation, register_cost_term
 
 
@@ -27,10 +30,20 @@ class FootprintTerm(CostTerm):
         if bodies is None:
             bodies = agent_bodies(p.means, c, s.cfg.dt)
         guarded = guarded_modes(p.probs, s.mask, c.prob_floor).to(ev.states.dtype)  # (B, N, K)
-        g = footprint_margins(ev.states[:, 1:], bodies, c)
-        cost = (barrier(g, c.clearance).sum(-1) * guarded).sum(dim=(1, 2))
-        if c.terminal and p.means.shape[1] > 0:
-            g_t, ahead = rss_margins(ev.states[:, 1:][:, list(RSS_STEPS)], bodies.at, bodies.velocity, c,
-                                     self.brake, s.cfg.dt)
-            cost = cost + (barrier(g_t, c.clearance).mul(ahead).sum(-1) * guarded).sum(dim=(1, 2))
-        return cost
+        steps = RSS_STEPS if c.terminal and p.means.shape[1] > 0 else ()
+        offsets = circle_offsets(c.circles, c.length, ev.states.dtype, ev.states.device)
+        consts = (2.0 * cover_radius(c), c.clearance, c.width + c.lateral_margin, c.length, self.brake,
+                  c.leader_brake, s.cfg.dt)
+        return footprint_barrier(ev.states[:, 1:], bodies.centres, bodies.extra, guarded, bodies.at,
+                                 bodies.velocity, offsets, steps, consts)
+
+
+def footprint_cost(states, bodies, guarded, cfg: SafetyConfig, brake: float, dt: float):
+    """The term's value in plain torch (autograd; the reference of the fused kernel):
+    states (B, T+1, 4), guarded (B, N, K) float -> (B,)."""
+    g = footprint_margins(states[:, 1:], bodies, cfg)
+    cost = (barrier(g, cfg.clearance).sum(-1) * guarded).sum(dim=(1, 2))
+    if cfg.terminal and bodies.at.shape[1] > 0:
+        h, ahead = rss_margins(states[:, 1:][:, list(RSS_STEPS)], bodies.at, bodies.velocity, cfg, brake, dt)
+        cost = cost + (barrier(h, cfg.clearance).mul(ahead).sum(-1) * guarded).sum(dim=(1, 2))
+    return cost

@@ -51,7 +51,7 @@ class AgentBodies:
     """The agents' bodies along their mode paths (plan-independent: once per solve).
 
     Fields:
-        centres: (B, N, K, T, C, 2) cover circle centres.
+        centres: (C, 2, B, N, K, T) cover circle centres (x and y planes per circle).
         heading: (B, N, K, T) [rad] path tangents (0 where unknown).
         known: (B, N, K, T) bool, the heading is known (the mode or a sibling moves).
         extra: (B, N, K, T) [m] what the cover's radius grows by where the heading
@@ -78,7 +78,8 @@ def agent_bodies(means: Tensor, cfg: SafetyConfig, dt: float) -> AgentBodies:
     """:class:`AgentBodies` of mode paths ``means (B, N, K, T, 2)``."""
     tangent, known = path_headings(means)
     off = circle_offsets(cfg.circles, cfg.length, means.dtype, means.device)
-    centres = means[..., None, :] + off[:, None] * tangent[..., None, :]
+    # (C, 2, B, N, K, T): each circle's x and y a contiguous plane for the inner loop
+    centres = (means[None] + off[:, None, None, None, None, None] * tangent[None]).movedim(-1, 1).contiguous()
     heading = torch.atan2(tangent[..., 1], tangent[..., 0])
     extra = torch.where(known, 0.0, body_radius(cfg) - cover_radius(cfg)).to(means.dtype)
     # velocities at the steps the RSS margins are taken (RSS_STEPS), by differences
@@ -100,8 +101,8 @@ def footprint_margins(ego_states: Tensor, bodies: AgentBodies, cfg: SafetyConfig
     for i in range(cfg.circles):
         e = (pos + off[i] * head)[:, None, None]  # (B, 1, 1, T, 2)
         for j in range(cfg.circles):
-            diff = e - bodies.centres[..., j, :]
-            dij = (diff * diff).sum(-1)
+            dx, dy = e[..., 0] - bodies.centres[j, 0], e[..., 1] - bodies.centres[j, 1]
+            dij = dx * dx + dy * dy
             d2 = dij if d2 is None else torch.minimum(d2, dij)
     # the closest pair binds; sqrt of the minimum, once
     return d2.clamp_min(1e-12).sqrt() - 2.0 * cover_radius(cfg) - bodies.extra
