@@ -194,14 +194,19 @@ class FootprintBarrier(torch.autograd.Function):
                     bo = torch.where(closer, o, bo)
         dist = d2.clamp_min(1e-12).sqrt()
         g = dist - two_r - extra
-        f, fp = _barrier_and_slope(g, c0)
-        w = guarded[..., None]
-        cost = (f * w).sum(dim=(1, 2, 3))
-        # dg/de: the unit vector of the binding pair, scaled by the barrier's slope; de/dθ = o (-sin, cos)
-        scale = fp * w / dist
-        sx, sy = scale * bx, scale * by
-        grad_th = (bo * (sy * cs[:, None, None] - sx * sn[:, None, None])).sum(dim=(1, 2))  # (B, T)
-        grad = torch.stack([sx.sum(dim=(1, 2)), sy.sum(dim=(1, 2)), grad_th, torch.zeros_like(grad_th)], -1)
+        # nothing within the clearance (the common case): zero cost and gradient, without
+        # the barrier's passes (a data-dependent branch: eager only, not under torch.func)
+        if _functorch_active() or bool((g < c0).any()):
+            f, fp = _barrier_and_slope(g, c0)
+            w = guarded[..., None]
+            cost = (f * w).sum(dim=(1, 2, 3))
+            # dg/de: the unit vector of the binding pair, scaled by the barrier's slope; de/dθ = o (-sin, cos)
+            scale = fp * w / dist
+            sx, sy = scale * bx, scale * by
+            grad_th = (bo * (sy * cs[:, None, None] - sx * sn[:, None, None])).sum(dim=(1, 2))  # (B, T)
+            grad = torch.stack([sx.sum(dim=(1, 2)), sy.sum(dim=(1, 2)), grad_th, torch.zeros_like(grad_th)], -1)
+        else:
+            cost, grad = ego.new_zeros(ego.shape[0]), torch.zeros_like(ego)
         if steps:
             er = ego[:, list(steps)]  # (B, S, 4)
             c, s = torch.cos(er[..., 2])[:, None, None], torch.sin(er[..., 2])[:, None, None]

@@ -166,3 +166,35 @@ def test_fallback_brakes_within_the_bounds_and_layer_off_changes_nothing_else():
     off = dataclasses.replace(cfg, safety=SafetyConfig(enabled=False))
     r = Planner(off).plan(s.ego, s.reference, s.prediction)
     assert not bool(r.diagnostics.safety_intervened[0]) and bool(r.diagnostics.safety_ok[0])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fused_footprint_matches_plain_torch_and_gradcheck(seed):
+    from torchprobe.config import ObjectiveConfig
+    from torchprobe.costs.base import Evaluation
+    from torchprobe.costs.footprint import FootprintTerm, footprint_cost
+    from torchprobe.scene import prepare_scene
+
+    s = random_scene(4, dtype=torch.float64, seed=seed)
+    ps = prepare_scene(s.ego, s.reference, s.prediction, ObjectiveConfig(alpha3=0.0))
+    g = torch.Generator().manual_seed(seed)
+    u = (torch.randn(4, 25, 2, generator=g, dtype=torch.float64) * torch.tensor([2.0, 0.2], dtype=torch.float64))
+    u.requires_grad_(True)
+    term = FootprintTerm(1.0, CFG, 5.0)
+    fused = term.value(Evaluation(ps, u))
+    (g_fused,) = torch.autograd.grad(fused.sum(), u)
+    ev = Evaluation(ps, u)
+    bodies = agent_bodies(ps.prediction.means, CFG, 0.1)
+    plain = footprint_cost(ev.states, bodies, guarded_modes(ps.prediction.probs, ps.mask, CFG.prob_floor).double(),
+                           CFG, 5.0, 0.1)
+    (g_plain,) = torch.autograd.grad(plain.sum(), u)
+    assert (plain > 0).any()  # some rows come near an agent: the comparison covers the barrier
+    assert torch.allclose(fused, plain, rtol=1e-10, atol=1e-10)
+    assert torch.allclose(g_fused, g_plain, rtol=1e-8, atol=1e-8 * float(g_plain.abs().max()))
+    # the analytic gradient against finite differences, on a scaled-down cost
+    small = u.detach()[:1, :8].clone().requires_grad_(True)
+    ps1 = prepare_scene(type(s.ego)(s.ego.state[:1]), s.reference[:1, :9],
+                        GaussianMixture(*(x[:1] for x in (s.prediction.means[..., :8, :], s.prediction.covs[..., :8, :, :],
+                                                          s.prediction.probs, s.prediction.mask))),
+                        ObjectiveConfig(alpha3=0.0, horizon=8))
+    assert torch.autograd.gradcheck(lambda x: 1e-4 * term.value(Evaluation(ps1, x)), (small,), atol=1e-5)
