@@ -50,7 +50,8 @@ class PlanDiagnostics:
             or where none of its guesses passes the safety check).
         safety_intervened: (B,) bool, no solved plan passed the safety check and the
             braking fallback was returned instead.
-        safety_rejected: (B,) how many of the scene's solved rows failed the check.
+        safety_rejected: (B,) how many of the scene's solved rows the check set aside (it
+            checks each scene's best row first, the others only where that one fails).
         safety_ok: (B,) bool, the returned plan passes the check (True with the layer off).
         safety_margin: (B,) [m] smallest cover-to-cover margin of the returned plan to a
             guarded mode (inf where none, or with the layer off).
@@ -169,10 +170,7 @@ class Planner:
             score = torch.where(torch.isfinite(score), score, torch.full_like(score, math.inf))
             brake = -cfg.accel_bounds[0]
             if cfg.safety.enabled:  # a row that fails the final check is never chosen
-                check = check_plans(final.evaluation.states, rows.prediction, cfg.safety, brake, oc.dt,
-                                    aux.get("safety_bodies"))
-                score = torch.where(check.ok, score, torch.full_like(score, math.inf))
-                rejected = (~check.ok).view(B, C * G).sum(1)
+                score, row_ok, row_margin, rejected = self._safe_scores(score, final.evaluation.states, rows, aux, B)
             chosen = score.view(B, C * G).argmin(dim=1)
             cand_scores = score.view(B, C, G).amin(dim=2)
             pick = torch.arange(B, device=device) * (C * G) + chosen
@@ -193,7 +191,7 @@ class Planner:
             if cfg.safety.enabled:
                 unsafe = ~torch.isfinite(score.view(B, C * G).amin(1)) & ~bad
                 controls, states, intervened, ok, margin = self._safety_fallback(
-                    scene, controls, states, unsafe, check.ok[pick], check.min_margin[pick], decel, brake)
+                    scene, controls, states, unsafe, row_ok[pick], row_margin[pick], decel, brake)
                 bad = bad & ~intervened
             else:
                 intervened = torch.zeros(B, dtype=torch.bool, device=device)
@@ -211,6 +209,37 @@ class Planner:
             converged=converged[pick], fell_back=bad, chosen=chosen, constraint_violation=violation, history=hist,
             candidate_scores=cand_scores, safety_intervened=intervened, safety_rejected=rejected, safety_ok=ok,
             safety_margin=margin))
+
+    def _safe_scores(self, score: Tensor, states: Tensor, rows: PreparedScene, aux: dict, B: int):
+        """The final check, lazily: first each scene's best row; where that fails, all
+        its other rows. Returns the scores with failing rows set to inf, and per row
+        ok (R,), margin (R,) (rows never checked: ok False, margin inf; they are
+        never chosen, as a checked row of the same scene scored better) and per
+        scene the number of rows that failed (B,)."""
+        cfg, dt = self.cfg, rows.cfg.dt
+        R = score.shape[0]
+        per = R // B
+        bodies = aux.get("safety_bodies")
+        ok = torch.zeros(R, dtype=torch.bool, device=score.device)
+        margin = torch.full((R,), math.inf, dtype=score.dtype, device=score.device)
+        checked = torch.zeros_like(ok)
+        p = rows.prediction
+        for first in (True, False):
+            best = torch.arange(B, device=score.device) * per + score.view(B, per).argmin(1)
+            if first:
+                idx = best
+            else:  # every unchecked row of the scenes whose best row failed
+                redo = torch.zeros(B, per, dtype=torch.bool, device=score.device)
+                redo[~ok[best] & torch.isfinite(score[best])] = True
+                idx = torch.nonzero(redo.flatten() & ~checked).flatten()
+            if idx.numel() == 0:
+                break
+            res = check_plans(states[idx], GaussianMixture(p.means[idx], p.covs[idx], p.probs[idx], p.mask[idx]),
+                              cfg.safety, -cfg.accel_bounds[0], dt, None if bodies is None else bodies.rows(idx))
+            checked[idx], ok[idx], margin[idx] = True, res.ok, res.min_margin
+            score = torch.where(checked & ~ok, torch.full_like(score, math.inf), score)
+        rejected = (checked & ~ok).view(B, per).sum(1)
+        return score, ok, margin, rejected
 
     def _safety_fallback(self, scene: PreparedScene, controls: Tensor, states: Tensor, unsafe: Tensor,
                          ok: Tensor, margin: Tensor, decel: float, brake: float):

@@ -67,6 +67,11 @@ class AgentBodies:
     velocity: Tensor
     at: Tensor
 
+    def rows(self, idx: Tensor) -> "AgentBodies":
+        """The bodies of plans ``idx`` (a (P,) index into B)."""
+        return AgentBodies(self.centres[:, :, idx], self.heading[idx], self.known[idx], self.extra[idx],
+                           self.velocity[idx], self.at[idx])
+
 
 #: Horizon steps (0-based into t = 1..T) where the RSS distance must hold: the first,
 #: where the prediction is closest to the truth (so a leader that brakes harder than
