@@ -299,6 +299,12 @@ class SafetyConfig:
     # within this (so a car ahead in the next lane does not)
     lateral_margin: float = 0.3
     check_margin: float = 0.0  # [m] the final check grows every body by this on each side
+    # [s] a mode that would run into the ego from behind (behind it, heading the same
+    # way within 60°) is guarded only this far into the horizon: after its response
+    # time the follower keeps its distance (RSS's rule for the rear car). Without it a
+    # follower's constant-acceleration "close up" mode forbids every merge in front of
+    # it (A.1: the ego merged behind the defensive trailing car it had probed)
+    follower_response: float = 1.0
 
     def check(self, path: str) -> None:
         if not 0.0 <= self.prob_floor < 1.0:
@@ -312,6 +318,7 @@ class SafetyConfig:
         _positive(path, "leader_brake", self.leader_brake)
         _non_negative(path, "lateral_margin", self.lateral_margin)
         _non_negative(path, "check_margin", self.check_margin)
+        _non_negative(path, "follower_response", self.follower_response)
 
 
 @dataclass(frozen=True)

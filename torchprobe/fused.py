@@ -158,62 +158,75 @@ class FootprintBarrier(torch.autograd.Function):
 
     Inputs:
         ego (B, T, 4) the plan's states at t = 1..T — the only input with a gradient;
-        centres (C, 2, B, N, K, T), extra (B, N, K, T) the agents' covers;
+        middle, tangent (2, B, N, K, T) the modes' positions and unit headings, screen2
+        (B, N, K, T) the squared centre distance below which an entry can cost
+        anything (-1 where not guarded), extra (B, N, K, T) the agents' covers' growth;
         guarded (B, N, K) float 0/1; at (B, N, K, S, 2), velocity (B, N, K, S, 2) the
         modes at the RSS steps ``steps`` (a tuple of S step indices, or () for none);
         offsets (C,) the cover circles along a body; consts: radius sum 2r, clearance,
-        width + lateral margin, body length, b_min, b_max, dt.
+        width + lateral margin, body length, b_min, b_max, dt, the first step at which a
+        follower is not guarded, and the cos of the heading difference it may have.
     Output: cost (B,).
 
-    Entries with a margin beyond the clearance cost nothing and get no gradient; when
-    no entry is within it the backward pass is a zero tensor.
+    Entries with a margin beyond the clearance cost nothing and get no gradient: the
+    kernel screens them out on the centres' distance and pairs the circles only of
+    the few left (packed), which makes it a handful of passes over (B, N, K, T).
     """
 
     @staticmethod
-    def forward(ego, centres, extra, guarded, at, velocity, offsets, steps, consts):
-        two_r, c0, lat_lim, length, brake, lead_brake, dt = consts
+    def forward(ego, middle, tangent, screen2, extra, guarded, at, velocity, offsets, steps, consts):
+        two_r, c0, lat_lim, length, brake, lead_brake, dt, first_free, follower_cos = consts
+        B, T = ego.shape[:2]
         x, y, th = ego[..., 0], ego[..., 1], ego[..., 2]
         cs, sn = torch.cos(th), torch.sin(th)
-        C = centres.shape[0]
-        # every ego circle against every agent circle on contiguous (B, N, K, T) planes,
-        # keeping the binding pair's difference and ego offset (a broadcast 7-d
-        # difference measured 15x slower)
-        d2 = bx = by = bo = None
-        for i in range(C):
-            o = float(offsets[i])
-            ex, ey = (x + o * cs)[:, None, None], (y + o * sn)[:, None, None]  # (B, 1, 1, T)
-            for j in range(C):
-                dx, dy = ex - centres[j, 0], ey - centres[j, 1]
-                dij = dx * dx + dy * dy
-                if d2 is None:
-                    d2, bx, by, bo = dij, dx, dy, torch.full_like(dij, o)
-                else:
-                    closer = dij < d2
-                    d2 = torch.where(closer, dij, d2)
-                    bx, by = torch.where(closer, dx, bx), torch.where(closer, dy, by)
-                    bo = torch.where(closer, o, bo)
-        dist = d2.clamp_min(1e-12).sqrt()
-        g = dist - two_r - extra
-        # nothing within the clearance (the common case): zero cost and gradient, without
-        # the barrier's passes (a data-dependent branch: eager only, not under torch.func)
-        if _functorch_active() or bool((g < c0).any()):
+        # screen on the centres: an entry whose centres are farther apart than the
+        # covers' reach plus the clearance (screen2, squared; -1 where not guarded)
+        # cannot cost anything, so only the others are packed and paired
+        dx = x[:, None, None] - middle[0]  # (B, N, K, T)
+        dy = y[:, None, None] - middle[1]
+        flat = (torch.addcmul(dx * dx, dy, dy) < screen2).reshape(-1).nonzero().squeeze(1)  # (P,)
+        cost = ego.new_zeros(B)
+        grad = torch.zeros_like(ego)
+        if flat.numel():
+            NKT = dx[0].numel()
+            b_i = torch.div(flat, NKT, rounding_mode="floor")
+            bt = b_i * T + flat % T  # into (B * T)
+            # index_select, not advanced indexing: the latter measured several times slower
+            c_p, s_p = cs.reshape(-1).index_select(0, bt), sn.reshape(-1).index_select(0, bt)
+            dx_p, dy_p = dx.reshape(-1).index_select(0, flat), dy.reshape(-1).index_select(0, flat)
+            tx_p, ty_p = tangent[0].reshape(-1).index_select(0, flat), tangent[1].reshape(-1).index_select(0, flat)
+            # every ego circle (i) against every agent circle (j) at once: (P, C, C), the closest pair binds
+            ex = dx_p[:, None] + offsets * c_p[:, None]  # (P, C)
+            ey = dy_p[:, None] + offsets * s_p[:, None]
+            ddx = (ex[:, :, None] - offsets * tx_p[:, None, None]).flatten(1)  # (P, C * C)
+            ddy = (ey[:, :, None] - offsets * ty_p[:, None, None]).flatten(1)
+            d2, j = (ddx * ddx + ddy * ddy).min(1)
+            bx, by = ddx.gather(1, j[:, None])[:, 0], ddy.gather(1, j[:, None])[:, 0]
+            bo = offsets[torch.div(j, offsets.shape[0], rounding_mode="floor")]
+            dist = d2.clamp_min(1e-12).sqrt()
+            g = dist - two_r - extra.reshape(-1).index_select(0, flat)
             f, fp = _barrier_and_slope(g, c0)
-            w = guarded[..., None]
-            cost = (f * w).sum(dim=(1, 2, 3))
+            w = guarded.reshape(-1).index_select(0, torch.div(flat, T, rounding_mode="floor"))
+            # a follower past its response time is not guarded (safety/layer.py follower_entries)
+            free = ((dx_p * c_p + dy_p * s_p) > 0) & ((tx_p * c_p + ty_p * s_p) > follower_cos) \
+                & (flat % T >= first_free)
+            w = w.masked_fill(free, 0.0)
+            cost = cost.index_add(0, b_i, f * w)
             # dg/de: the unit vector of the binding pair, scaled by the barrier's slope; de/dθ = o (-sin, cos)
             scale = fp * w / dist
             sx, sy = scale * bx, scale * by
-            grad_th = (bo * (sy * cs[:, None, None] - sx * sn[:, None, None])).sum(dim=(1, 2))  # (B, T)
-            grad = torch.stack([sx.sum(dim=(1, 2)), sy.sum(dim=(1, 2)), grad_th, torch.zeros_like(grad_th)], -1)
-        else:
-            cost, grad = ego.new_zeros(ego.shape[0]), torch.zeros_like(ego)
+            g_p = torch.stack([sx, sy, bo * (sy * c_p - sx * s_p), torch.zeros_like(sx)], -1)
+            grad = grad.view(B * T, 4).index_add(0, bt, g_p).view(B, T, 4)
         if steps:
             er = ego[:, list(steps)]  # (B, S, 4)
             c, s = torch.cos(er[..., 2])[:, None, None], torch.sin(er[..., 2])[:, None, None]
             d = at - er[:, None, None, :, :2]
             lon = c * d[..., 0] + s * d[..., 1]
             lat = -s * d[..., 0] + c * d[..., 1]
-            ahead = ((lon > 0) & (lat.abs() < lat_lim)).to(ego.dtype) * guarded[..., None]
+            ahead = (lon > 0) & (lat.abs() < lat_lim) & (guarded[..., None] > 0)
+            if not (_functorch_active() or bool(ahead.any())):
+                return cost, grad
+            ahead = ahead.to(ego.dtype)
             v_e = er[..., 3].clamp_min(0.0)[:, None, None]
             vf_raw = c * velocity[..., 0] + s * velocity[..., 1]
             v_f = vf_raw.clamp_min(0.0)
@@ -240,7 +253,7 @@ class FootprintBarrier(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_cost, *unused):
         (grad,) = ctx.saved_tensors
-        return g_cost[:, None, None] * grad, None, None, None, None, None, None, None, None
+        return g_cost[:, None, None] * grad, None, None, None, None, None, None, None, None, None, None
 
 
 def _ctx_style(fn: type) -> type:
@@ -282,7 +295,7 @@ def particle_kl(dist, static_logits, phi, log_weights, S, Cbar) -> Tensor:
     return fn.apply(dist, static_logits, phi, log_weights, S, Cbar)[0]
 
 
-def footprint_barrier(ego, centres, extra, guarded, at, velocity, offsets, steps, consts) -> Tensor:
+def footprint_barrier(ego, middle, tangent, screen2, extra, guarded, at, velocity, offsets, steps, consts) -> Tensor:
     """:class:`FootprintBarrier`: returns cost (B,)."""
     fn = FootprintBarrier if _functorch_active() else _FootprintBarrierEager
-    return fn.apply(ego, centres, extra, guarded, at, velocity, offsets, steps, consts)[0]
+    return fn.apply(ego, middle, tangent, screen2, extra, guarded, at, velocity, offsets, steps, consts)[0]

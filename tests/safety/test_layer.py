@@ -13,7 +13,7 @@ import torch
 from torchprobe.config import PlannerConfig, SafetyConfig
 from torchprobe.planner import Planner
 from torchprobe.safety.geometry import boxes_overlap
-from torchprobe.safety.layer import (agent_bodies, barrier, check_plans, cover_radius, footprint_margins,
+from torchprobe.safety.layer import (agent_bodies, barrier, check_plans, cover_radius, follower_entries, footprint_margins,
                                      guarded_modes, rss_margins)
 from torchprobe.synthetic import lane_scene, random_scene
 from torchprobe.types import EgoState, GaussianMixture
@@ -118,6 +118,7 @@ def _overlaps(states, pred, cfg):
     bodies = agent_bodies(pred.means, cfg, 0.1)
     e = states[:, None, None, 1:]
     hit = boxes_overlap(e[..., :2], e[..., 2], pred.means, bodies.heading, cfg.length, cfg.width)
+    hit = hit & ~follower_entries(states[:, 1:], bodies, cfg, 0.1)  # followers past their response time
     return (hit & bodies.known & guarded_modes(pred.probs, pred.mask, cfg.prob_floor)[..., None]).flatten(1).any(1)
 
 

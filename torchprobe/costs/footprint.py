@@ -8,11 +8,13 @@ and leaves them in ``ev.aux["safety_bodies"]`` (computed here if absent).
 """
 from __future__ import annotations
 
+import torch
+
 from ..chance import circle_offsets
 from ..config import SafetyConfig
 from ..fused import footprint_barrier
-from ..safety.layer import (RSS_STEPS, agent_bodies, barrier, cover_radius, footprint_margins, guarded_modes,
-                            rss_margins)
+from ..safety.layer import (FOLLOWER_COS, RSS_STEPS, agent_bodies, barrier, cover_radius, follower_entries,
+                            footprint_margins, guarded_modes, rss_margins)
 from .base import CostTerm, Evaluation, register_cost_term
 
 
@@ -29,20 +31,27 @@ class FootprintTerm(CostTerm):
         bodies = ev.aux.get("safety_bodies")
         if bodies is None:
             bodies = agent_bodies(p.means, c, s.cfg.dt)
-        guarded = guarded_modes(p.probs, s.mask, c.prob_floor).to(ev.states.dtype)  # (B, N, K)
-        steps = RSS_STEPS if c.terminal and p.means.shape[1] > 0 else ()
+        guarded = guarded_modes(p.probs, s.mask, c.prob_floor)  # (B, N, K)
         offsets = circle_offsets(c.circles, c.length, ev.states.dtype, ev.states.device)
+        screen2 = ev.aux.get("safety_screen")
+        if screen2 is None:  # plan-independent: once per solve when the solver keeps it in aux
+            reach = 2.0 * float(offsets.abs().max()) + 2.0 * cover_radius(c) + c.clearance
+            screen2 = torch.where(guarded[..., None], (reach + bodies.extra) ** 2, torch.full_like(bodies.extra, -1.0))
+            ev.aux["safety_screen"] = screen2
+        steps = RSS_STEPS if c.terminal and p.means.shape[1] > 0 else ()
+        # steps from which a follower's mode is no longer guarded (0-based into t = 1..T)
+        first_free = max(int(round(c.follower_response / s.cfg.dt + 1e-9)), 0)
         consts = (2.0 * cover_radius(c), c.clearance, c.width + c.lateral_margin, c.length, self.brake,
-                  c.leader_brake, s.cfg.dt)
-        return footprint_barrier(ev.states[:, 1:], bodies.centres, bodies.extra, guarded, bodies.at,
-                                 bodies.velocity, offsets, steps, consts)
-
+                  c.leader_brake, s.cfg.dt, first_free, FOLLOWER_COS)
+        return footprint_barrier(ev.states[:, 1:], bodies.middle, bodies.tangent, screen2, bodies.extra,
+                                 guarded.to(ev.states.dtype), bodies.at, bodies.velocity, offsets, steps, consts)
 
 def footprint_cost(states, bodies, guarded, cfg: SafetyConfig, brake: float, dt: float):
     """The term's value in plain torch (autograd; the reference of the fused kernel):
     states (B, T+1, 4), guarded (B, N, K) float -> (B,)."""
     g = footprint_margins(states[:, 1:], bodies, cfg)
-    cost = (barrier(g, cfg.clearance).sum(-1) * guarded).sum(dim=(1, 2))
+    free = follower_entries(states[:, 1:].detach(), bodies, cfg, dt)
+    cost = (barrier(g, cfg.clearance).masked_fill(free, 0.0).sum(-1) * guarded).sum(dim=(1, 2))
     if cfg.terminal and bodies.at.shape[1] > 0:
         h, ahead = rss_margins(states[:, 1:][:, list(RSS_STEPS)], bodies.at, bodies.velocity, cfg, brake, dt)
         cost = cost + (barrier(h, cfg.clearance).mul(ahead).sum(-1) * guarded).sum(dim=(1, 2))

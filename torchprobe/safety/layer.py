@@ -58,6 +58,8 @@ class AgentBodies:
             is unknown (one disc over the whole body instead of C circles).
         velocity: (B, N, K, 2, 2) [m/s] each mode's velocity at the steps of
             ``RSS_STEPS``; at: (B, N, K, 2, 2) its positions there.
+        middle, tangent: (2, B, N, K, T) the mode's position and unit heading (0 where
+            unknown) as x and y planes (what the fused kernel screens and packs).
     """
 
     centres: Tensor
@@ -66,11 +68,13 @@ class AgentBodies:
     extra: Tensor
     velocity: Tensor
     at: Tensor
+    middle: Tensor
+    tangent: Tensor
 
     def rows(self, idx: Tensor) -> "AgentBodies":
         """The bodies of plans ``idx`` (a (P,) index into B)."""
         return AgentBodies(self.centres[:, :, idx], self.heading[idx], self.known[idx], self.extra[idx],
-                           self.velocity[idx], self.at[idx])
+                           self.velocity[idx], self.at[idx], self.middle[:, idx], self.tangent[:, idx])
 
 
 #: Horizon steps (0-based into t = 1..T) where the RSS distance must hold: the first,
@@ -94,7 +98,27 @@ def agent_bodies(means: Tensor, cfg: SafetyConfig, dt: float) -> AgentBodies:
         velocity = step[..., idx, :] / dt
     else:
         velocity = torch.zeros_like(means[..., idx, :])
-    return AgentBodies(centres, heading, known, extra, velocity, means[..., idx, :].contiguous())
+    return AgentBodies(centres, heading, known, extra, velocity, means[..., idx, :].contiguous(),
+                       means.movedim(-1, 0).contiguous(), tangent.movedim(-1, 0).contiguous())
+
+
+#: cos of the largest heading difference at which a mode behind the ego counts as a follower
+FOLLOWER_COS = 0.5
+
+
+def follower_entries(ego_states: Tensor, bodies: AgentBodies, cfg: SafetyConfig, dt: float) -> Tensor:
+    """(B, N, K, T) bool: entries past a follower's response time, where the mode is
+    behind the ego and heading its way (``cfg.follower_response``): not guarded.
+    ego_states (B, T, 4) at t = 1..T."""
+    th = ego_states[..., 2][:, None, None]
+    c, s = torch.cos(th), torch.sin(th)
+    rx = bodies.middle[0] - ego_states[..., 0][:, None, None]
+    ry = bodies.middle[1] - ego_states[..., 1][:, None, None]
+    behind = (c * rx + s * ry) < 0
+    same_way = (c * bodies.tangent[0] + s * bodies.tangent[1]) > FOLLOWER_COS
+    T = ego_states.shape[1]
+    late = torch.arange(1, T + 1, device=ego_states.device) * dt > cfg.follower_response + 1e-9
+    return behind & same_way & late
 
 
 def footprint_margins(ego_states: Tensor, bodies: AgentBodies, cfg: SafetyConfig) -> Tensor:
@@ -179,7 +203,8 @@ def check_plans(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
     """Check plans ``states (B, T+1, 4)`` against every guarded mode of
     ``prediction`` (B, N, K, T, ·): the exact oriented boxes (grown by
     ``cfg.check_margin``) at every step t = 1..T must not overlap, an agent of
-    unknown heading being its covering disc; and the terminal condition."""
+    unknown heading being its covering disc (a follower past its response time
+    excepted, :func:`follower_entries`); and the terminal condition."""
     with torch.no_grad():
         if bodies is None:
             bodies = agent_bodies(prediction.means, cfg, dt)
@@ -190,7 +215,7 @@ def check_plans(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
         box_hit = boxes_overlap(e_pos, e_th, prediction.means, bodies.heading, cfg.length, cfg.width, m)
         disc = box_disc_distance(e_pos, e_th, prediction.means, body_radius(cfg), cfg.length + 2 * m,
                                  cfg.width + 2 * m)
-        hit = torch.where(bodies.known, box_hit, disc <= 0)
+        hit = torch.where(bodies.known, box_hit, disc <= 0) & ~follower_entries(ego, bodies, cfg, dt)
         footprint_ok = ~(hit & guarded).flatten(1).any(1)
         # distance where it is cheap to have: the disc's for unknown headings, the cover's otherwise
         gap = torch.where(bodies.known, footprint_margins(ego, bodies, cfg).clamp_min(0.0), disc.clamp_min(0.0))
