@@ -76,8 +76,14 @@ def test_quick_benchmark_output(bench, capsys):
     else:
         assert "skipped" in ip
 
+    sf = r["safety"]
+    assert [x["B"] for x in sf["rows"]] == [1, 16] and "### Safety layer" in text
+    for x in sf["rows"]:
+        assert _finite_positive(x["on_ms"]) and _finite_positive(x["off_ms"])
+        assert x["ratio"] == pytest.approx(x["on_ms"] / x["off_ms"])
+
     names = [t["target"] for t in r["targets"]]
-    assert len(names) == 4
+    assert len(names) == 4 + len(sf["rows"])
     assert r["targets"][0]["value"] == pytest.approx(lat["median_ms"])
     assert _finite_positive(r["total_s"])
 

@@ -74,6 +74,9 @@ _WORKER_FLAG = "--worker"
 _RESULT_MARK = "@@PLANNER_BENCH_RESULT@@ "
 
 #: Settings of a full run and of ``--quick``; explicit flags override either.
+#: The safety layer may cost at most this ratio of a replan without it (issue 15).
+TARGET_SAFETY_RATIO = 1.15
+
 DEFAULTS = {
     "full": dict(batch_sizes=[1, 16, 64, 256, 1024], agents=[3, 7], particles=[100, 1000], repeats=5,
                  latency_repeats=100, row_seconds=8.0, max_plan_seconds=30.0, ipopt_scenes=20,
@@ -687,6 +690,10 @@ def _targets(r: dict) -> list[dict]:
     out.append({"target": f"B=1024, N=7, M=1000 fits in {TARGET_MEMORY_GIB:g} GB (peak RSS)",
                 "value": None if x is None else x["peak_rss_mib"] / 1024.0, "unit": "GiB",
                 "met": None if x is None else x["peak_rss_mib"] / 1024.0 <= TARGET_MEMORY_GIB})
+    for x in (r.get("safety") or {}).get("rows", []):
+        out.append({"target": f"safety layer <= {100 * (TARGET_SAFETY_RATIO - 1):g} % of a replan (B={x['B']}, "
+                              "layer on / off, medians)",
+                    "value": x["ratio"], "unit": "on / off", "met": x["ratio"] <= TARGET_SAFETY_RATIO})
     return out
 
 
