@@ -8,11 +8,16 @@ Margins are in metres, >= 0 where safe:
   of the agent mode's, minus two radii (each body is covered by ``circles``
   circles along its heading; an agent whose heading is unknown, standing
   throughout, by one disc over its whole body);
-- terminal (RSS, Shalev-Shwartz et al. 2017, longitudinal rule with ρ = 0): for
-  each mode ahead of the ego at the horizon's end, overlapping it sideways, the
-  bumper gap along the ego's heading minus
-  ``d_min = [v_e² / (2 b_min) - v_f² / (2 b_max)]⁺``, v_f the mode's speed
-  along the ego's heading (>= 0), b_min the ego's braking bound.
+- RSS (Shalev-Shwartz et al. 2017, longitudinal rule with ρ = 0), at the first
+  and the last step of the horizon (``RSS_STEPS``): for each mode ahead of the
+  ego, overlapping it sideways, the bumper gap along the ego's heading minus
+  ``d_min = [v_e² / (2 b_min) + v_e dt - v_f² / (2 b_max)]⁺``, v_f the mode's
+  speed along the ego's heading (>= 0), b_min the ego's braking bound (the
+  v_e dt: the Euler steps of a stop cover more than the continuous v²/(2b)).
+
+A mode behind the ego and heading its way (a follower) is guarded only for its
+response time (``cfg.follower_response``): after it, RSS leaves the distance to
+the rear car.
 
 Shapes: B plans, N agents, K modes, T steps, C circles.
 """
@@ -188,8 +193,9 @@ class SafetyCheck:
         ok: (B,) bool, the plan passes both parts.
         footprint_ok: (B,) no overlap of the exact bodies with a guarded mode.
         terminal_ok: (B,) the RSS terminal condition holds (True when off).
-        min_margin: (B,) [m] the smallest exact body distance to a guarded mode
-            along the plan (inf where none; 0 where they overlap).
+        min_margin: (B,) [m] the smallest cover-to-cover margin to a guarded mode along
+            the plan (a lower bound of the body distance; the disc's distance for an agent
+            of unknown heading; inf where none; 0 where the bodies overlap).
     """
 
     ok: Tensor
