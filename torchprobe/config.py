@@ -354,6 +354,9 @@ class PlannerConfig:
             lo, hi = getattr(self, name)
             if not lo < hi:
                 raise ConfigError(f"{path}.{name}: expected low < high, got {[lo, hi]}")
+        if self.safety.enabled and not self.accel_bounds[0] < 0:
+            raise ConfigError(f"{path}.accel_bounds: the safety layer needs a braking bound below 0 m/s², got "
+                              f"{list(self.accel_bounds)}")
         if not self.guesses:
             raise ConfigError(f"{path}.guesses: expected at least one initial guess")
         known = ("warm", "coast", "brake", "accelerate", "left", "right")

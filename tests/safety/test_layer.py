@@ -199,3 +199,16 @@ def test_fused_footprint_matches_plain_torch_and_gradcheck(seed):
                                                           s.prediction.probs, s.prediction.mask))),
                         ObjectiveConfig(alpha3=0.0, horizon=8))
     assert torch.autograd.gradcheck(lambda x: 1e-4 * term.value(Evaluation(ps1, x)), (small,), atol=1e-5)
+
+
+def test_config_checks():
+    from torchprobe.config import ConfigError, from_dict
+
+    with pytest.raises(ConfigError, match="safety.prob_floor"):
+        from_dict(PlannerConfig, {"safety": {"prob_floor": 1.5}})
+    with pytest.raises(ConfigError, match="safety.circles"):
+        from_dict(PlannerConfig, {"safety": {"circles": 0}})
+    with pytest.raises(ConfigError, match="accel_bounds"):
+        from_dict(PlannerConfig, {"accel_bounds": [0.5, 3.0]})
+    with pytest.raises(ConfigError, match="did you mean 'clearance'"):
+        from_dict(PlannerConfig, {"safety": {"clearence": 0.4}})

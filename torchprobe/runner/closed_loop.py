@@ -181,6 +181,8 @@ class ClosedLoop:
         self.planner = planner if planner is not None else Planner(planner_cfg or PlannerConfig())
         self.cfg: PlannerConfig = getattr(self.planner, "cfg", planner_cfg or PlannerConfig())
         self.objective = self.cfg.effective_objective()
+        # [m/s²] the loop's own braking fallback, never beyond the control bounds
+        self._fallback_decel = min(abs(self.cfg.fallback_decel), -self.cfg.accel_bounds[0])
         T, dt = self.objective.horizon, self.objective.dt
         self.predictor = (make_predictor(predictor, horizon=T, dt=dt) if isinstance(predictor, str) else predictor)
         if self.predictor.horizon != T or abs(self.predictor.dt - dt) > 1e-9:
@@ -402,7 +404,7 @@ class ClosedLoop:
                       else si.detach().cpu().numpy().astype(bool).reshape(len(eps)))
         bad = ~(torch.isfinite(controls).flatten(1).all(1) & torch.isfinite(states).flatten(1).all(1))
         if bool(bad.any()):  # never send NaN, even if the planner did not flag it
-            fb_u, fb_x = braking_plan(obs.ego, T, dt, self.cfg.fallback_decel)
+            fb_u, fb_x = braking_plan(obs.ego, T, dt, self._fallback_decel)
             controls = torch.where(bad[:, None, None], fb_u, controls)
             states = torch.where(bad[:, None, None], fb_x, states)
             fell_back |= bad.cpu().numpy()
@@ -427,7 +429,7 @@ class ClosedLoop:
             a, w = float(u0[i, 0]), float(u0[i, 1])
             action = u.action_from_controls(a, w)
             if not np.all(np.isfinite(action)):
-                action = u.action_from_controls(-abs(self.cfg.fallback_decel), 0.0)
+                action = u.action_from_controls(-self._fallback_decel, 0.0)
                 fell_back[i] = True
             _, _, term, trunc, inf = ep.env.step(action)
             ep.steps += 1
