@@ -199,3 +199,11 @@ def test_wilcoxon_ties_and_zeros_match_scipy_auto():
     # n = 13 with ties: the case scipy itself computes slowly
     d = np.arange(13) % 4 + 1.0
     assert stats.wilcoxon_paired(list(d), [0.0] * 13, method="t").p == pytest.approx(2 / 2 ** 13)
+
+
+def test_wilcoxon_with_one_nonzero_difference():
+    # mostly-zero counts (safety interventions): one nonzero pair is no evidence either way
+    from torchprobe.evaluation.stats import wilcoxon_paired
+
+    t = wilcoxon_paired([0, 0, 0, 0, 0, 1], [0, 0, 0, 0, 0, 0])
+    assert t.p == 1.0 and t.n_pairs == 6

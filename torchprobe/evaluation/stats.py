@@ -248,6 +248,8 @@ def _wilcoxon(d: np.ndarray) -> tuple[float, float]:
     often), so the same permutation test is run here with a vectorised W+;
     the tests check the p-values are identical."""
     nonzero = d[d != 0.0]
+    if nonzero.size == 1:  # one sign flip either way: W = min(W+, W-) = 0, every permutation as extreme
+        return 0.0, 1.0
     ties = np.unique(np.abs(nonzero)).size < nonzero.size
     if (ties or nonzero.size < d.size) and d.size <= 13:
         stat = float(_st.wilcoxon(d, zero_method="wilcox", method="asymptotic").statistic)
