@@ -31,9 +31,40 @@ _Loader.add_implicit_resolver(
 )
 
 
-def safe_load(text: str):
-    """``yaml.load`` with the safe loader above (no arbitrary objects, ever)."""
-    return yaml.load(text, Loader=_Loader)
+def safe_load(text: str, source: str = "<string>"):
+    """``yaml.load`` with the safe loader above (no arbitrary objects, ever).
+
+    Raises:
+        ConfigError: malformed YAML or a tag the safe loader refuses
+            (``!!python/...``), naming ``source`` with line and column.
+    """
+    try:
+        return yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError as e:
+        raise ConfigError(_yaml_message(source, e)) from None
+
+
+def _yaml_message(source: str, e: yaml.YAMLError) -> str:
+    mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
+    where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark is not None else source
+    what = " ".join(str(getattr(e, "problem", None) or e).split())
+    return f"{where}: invalid YAML ({what})"
+
+
+def read_yaml_file(path: str | Path):
+    """Parse a YAML file with :func:`safe_load`; a binary file is a ``ConfigError``.
+
+    ``OSError`` (missing file, a directory, no permission) passes through for the
+    caller to report.
+    """
+    raw = Path(path).read_bytes()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not a UTF-8 text file (byte {e.start}: {raw[e.start]:#04x})") from None
+    if "\x00" in text:
+        raise ConfigError(f"{path}: not a text file (it contains NUL bytes)")
+    return safe_load(text, str(path))
 
 
 class ConfigError(ValueError):
@@ -510,7 +541,7 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
         if "=" not in item:
             raise ConfigError(f"override {item!r}: expected KEY=VALUE")
         key, raw = item.split("=", 1)
-        _set_dotted(data, key.strip(), safe_load(raw))
+        _set_dotted(data, key.strip(), safe_load(raw, f"override {item!r}"))
     return data
 
 
@@ -522,8 +553,7 @@ def load_config(cls, source: str | Path | Mapping | None = None, overrides: list
     elif isinstance(source, Mapping):
         data = dict(source)
     else:
-        text = Path(source).read_text()
-        data = safe_load(text) or {}
+        data = read_yaml_file(source) or {}
         if not isinstance(data, dict):
             raise ConfigError(f"{source}: expected a mapping at the top level, got {type(data).__name__}")
     data = _deep_copy(data)
