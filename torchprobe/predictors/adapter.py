@@ -20,6 +20,7 @@ Shape letters: B scenes, N agents, K modes, T steps.
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any, Callable, Literal, Optional
@@ -32,6 +33,7 @@ from ..types import GaussianMixture, _shape
 from .base import Predictor, PredictorConfig, PredictorOutput, check_history, register_predictor, rotation
 
 Tensor = torch.Tensor
+logger = logging.getLogger(__name__)
 
 #: log σ bounds of MTR / UniTraj's GMM loss: σ in [0.2 m, 148 m].
 LOG_SIGMA_MIN = math.log(0.2)
@@ -130,9 +132,14 @@ class ExternalModelAdapter(Predictor):
 
     ``make_predictor("external", model=net, horizon=25, num_modes=6)``. Stateless.
     Fallback (``fallback_prediction``) for ``short_history``, ``stale``,
-    ``non_finite`` (input) and ``invalid_output`` (NaN/+Inf anywhere in the agent's
-    model output, or all its logits -inf). A model output of the wrong shape is a
-    programming error and raises ``ValueError``.
+    ``non_finite`` (input), ``invalid_output`` (NaN/+Inf anywhere in the agent's
+    model output, all its logits -inf, or the converted mixture beyond the
+    config's ``max_mean_distance`` / ``max_sigma``) and ``model_error``: the model
+    raised an exception (any ``Exception``), so every real agent of the batch
+    (the model is called once per batch) gets the fallback. The first such error
+    is logged (warning, with its type, message and traceback) once per adapter;
+    later ones are only counted in :attr:`model_errors`. A model output of the
+    wrong type or shape is a programming error and raises ``ValueError``.
     """
 
     config_class = ExternalConfig
@@ -142,15 +149,26 @@ class ExternalModelAdapter(Predictor):
         if not callable(model):
             raise ConfigError(f"{self.name}.model: expected a callable or nn.Module, got {type(model).__name__}")
         self.model = model
+        #: how many calls of the model raised (each became a ``model_error`` fallback)
+        self.model_errors = 0
 
-    def _run(self, obs: SceneObservation) -> tuple[Tensor, Tensor]:
+    def _run(self, obs: SceneObservation) -> Optional[tuple[Tensor, Tensor]]:
+        """The model's (traj, logits) on obs's device and dtype; None if it raised."""
         c = self.config
         x = sanitize_observation(obs) if c.sanitize_inputs else obs
-        if c.no_grad:
-            with torch.no_grad():
+        try:
+            if c.no_grad:
+                with torch.no_grad():
+                    out = self.model(x)
+            else:
                 out = self.model(x)
-        else:
-            out = self.model(x)
+        except Exception as e:  # the user's model failing is a bad value for this step, not a crash
+            self.model_errors += 1
+            if self.model_errors == 1:
+                logger.warning("%s: the model raised %s: %s; all agents of the batch get the fallback "
+                               "(reason model_error); later errors of this adapter are counted in "
+                               "model_errors, not logged", self.name, type(e).__name__, e, exc_info=e)
+            return None
         if not (isinstance(out, (tuple, list)) and len(out) == 2
                 and all(isinstance(o, torch.Tensor) for o in out)):
             raise ValueError(f"{self.name}: the model must return (traj (B, N, K, T, 5), logits (B, N, K)), "
@@ -170,7 +188,15 @@ class ExternalModelAdapter(Predictor):
         obs.validate(strict=False)
         c = self.config
         hist = check_history(obs, c.min_history)
-        traj, logits = self._run(obs)
+        B, N = obs.agent_mask.shape
+        run = self._run(obs)
+        failed = run is None
+        if failed:
+            dtp, dev = obs.history.dtype, obs.history.device
+            traj = torch.zeros(B, N, self.num_modes, self.horizon, 5, dtype=dtp, device=dev)
+            logits = torch.zeros(B, N, self.num_modes, dtype=dtp, device=dev)
+        else:
+            traj, logits = run
         bad_out = (~torch.isfinite(traj).flatten(2).all(-1)
                    | torch.isnan(logits).any(-1) | torch.isposinf(logits).any(-1)
                    | torch.isneginf(logits).all(-1))
@@ -181,4 +207,5 @@ class ExternalModelAdapter(Predictor):
                                       obs.agent_mask, c.log_sigma_min, c.log_sigma_max, c.rho_limit, c.jitter)
         reason = dict(hist.reason)
         reason["invalid_output"] = bad_out & obs.agent_mask
+        reason["model_error"] = obs.agent_mask & failed
         return self.finish(obs, mix.means, mix.covs, mix.probs, reason)

@@ -16,6 +16,12 @@ on bad *values* (NaN/Inf, a too-short history, an agent off every lane), only
 on a programming error (wrong shapes or types). Such agents get a documented
 fallback, are marked in ``fallback`` and say why in ``reason``; the mixture
 always passes ``GaussianMixture.validate()`` and holds no NaN/Inf anywhere.
+Every predictor's raw output goes through :meth:`Predictor.finish`, which also
+refuses (``invalid_output``, per agent) outputs that are finite but not sane:
+a mean farther than ``max_mean_distance`` from the agent's current position, a
+σ beyond ``max_sigma`` (see :func:`sane_mixture_rows`). A model that raises
+(the external adapter's user model) gives ``model_error`` for the agents of the
+call instead of an exception.
 An older history step holding NaN/Inf counts as unobserved (it only shortens
 the history); a NaN/Inf in the current step, which every prediction starts
 from, is ``non_finite``.
@@ -41,6 +47,11 @@ Tensor = torch.Tensor
 #: they would overflow squares in float32 and no road scene has them.
 MAX_ABS = 1e6
 
+#: Reasons whose agents always get :func:`fallback_prediction` (in every predictor);
+#: predictors may add their own (GLK's ``off_lane`` / ``no_lane`` keep a degraded
+#: prediction of the predictor's own).
+GENERIC_REASONS = ("short_history", "stale", "non_finite", "invalid_output", "model_error")
+
 # --------------------------------------------------------------------------- config
 
 
@@ -59,6 +70,11 @@ class PredictorConfig:
     min_history: int = 2  # fewer finite observed steps than this -> fallback (short_history)
     fallback_sigma0: float = 2.0  # [m] std of the fallback Gaussian at t = 0 (isotropic)
     fallback_growth: float = 2.0  # [m/s] growth of that std: σ(t)² = σ0² + (g t)²
+    # Sanity bounds on the predictor's own output (beyond them: invalid_output, fallback).
+    # No road agent gets 1 km away within a planning horizon (25 steps of 0.1 s: 2.5 s);
+    # raise it for horizons of tens of seconds at highway speed.
+    max_mean_distance: float = 1000.0  # [m] farthest a mode's mean may be from the agent's current position
+    max_sigma: float = 1000.0  # [m] largest std (sqrt of a covariance's largest eigenvalue) accepted
 
     def check(self, path: str) -> None:
         for name in ("horizon", "num_modes", "min_history"):
@@ -69,6 +85,9 @@ class PredictorConfig:
                 raise ConfigError(f"{path}.{name}: expected a value > 0, got {getattr(self, name)}")
         if not self.fallback_growth >= 0:
             raise ConfigError(f"{path}.fallback_growth: expected a value >= 0, got {self.fallback_growth}")
+        for name in ("max_mean_distance", "max_sigma"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{path}.{name}: expected a value > 0, got {getattr(self, name)}")
 
 
 def build_config(cls, config=None, overrides: Optional[Mapping[str, Any]] = None, path: str = "predictor"):
@@ -101,8 +120,11 @@ class PredictorOutput:
         fallback: (B, N) bool, real agents not predicted by the predictor's own model.
         reason: name -> (B, N) bool, why (several may hold at once; each implies
             ``fallback``). Keys are the checks the predictor ran, e.g.
-            ``short_history``, ``stale``, ``non_finite``, ``invalid_output``,
-            ``off_lane``, ``no_lane``.
+            ``short_history``, ``stale``, ``non_finite`` (input checks),
+            ``invalid_output`` (the predictor's output for the agent is non-finite,
+            not a valid mixture or beyond the config's sanity bounds),
+            ``model_error`` (the model raised; every agent of the call), ``off_lane``,
+            ``no_lane``. :data:`GENERIC_REASONS` always get the shared fallback.
         state: pass it to the next ``predict`` call (None for stateless predictors).
         mode_log_likelihood: optional (B, N, K), log-likelihood of what was observed
             now under each mode of the *previous* call's prediction, for predictors
@@ -139,6 +161,18 @@ class HistoryCheck(NamedTuple):
     ok: Tensor
     finite: Tensor
     reason: dict[str, Tensor]
+
+
+def generic_fallback(reason: Mapping[str, Tensor]) -> Tensor:
+    """(B, N) bool: the union of the :data:`GENERIC_REASONS` present in ``reason``
+    (the agents that get :func:`fallback_prediction` whatever the predictor)."""
+    out = None
+    for name in GENERIC_REASONS:
+        if name in reason:
+            out = reason[name] if out is None else out | reason[name]
+    if out is None:
+        raise KeyError(f"reason holds none of {GENERIC_REASONS}")
+    return out
 
 
 def _finite(t: Tensor) -> Tensor:
@@ -250,6 +284,28 @@ def valid_mixture_rows(means: Tensor, covs: Tensor, probs: Tensor, atol: float =
     return fin & spd & dist
 
 
+def sane_mixture_rows(obs: SceneObservation, means: Tensor, covs: Tensor, probs: Tensor,
+                      max_mean_distance: float, max_sigma: float, atol: float = 1e-4) -> Tensor:
+    """(B, N) bool: :func:`valid_mixture_rows` and within the sanity bounds.
+
+    Bounds: every mode's mean at most ``max_mean_distance`` [m] from the agent's
+    current position (checked where the current step is observed and finite;
+    agents without one are ``stale`` / ``non_finite`` and substituted anyway),
+    and every covariance's largest eigenvalue at most ``max_sigma²`` [m²].
+    Overflow-safe (hypot), so 1e30 in float32 counts as far, not as NaN.
+    """
+    ok = valid_mixture_rows(means, covs, probs, atol)
+    cur = obs.history[:, :, -1]
+    known = obs.history_mask[:, :, -1] & _finite(cur).all(-1)
+    ref = torch.where(known[..., None], cur[..., :2], torch.zeros_like(cur[..., :2]))
+    d = means - ref[:, :, None, None, :]
+    far = (torch.hypot(d[..., 0], d[..., 1]) > max_mean_distance).flatten(2).any(-1) & known
+    a, b, c = covs[..., 0, 0], 0.5 * (covs[..., 0, 1] + covs[..., 1, 0]), covs[..., 1, 1]
+    lam = 0.5 * (a + c) + torch.hypot(0.5 * (a - c), b)  # largest eigenvalue of the symmetric part
+    wide = (lam > max_sigma ** 2).flatten(2).any(-1)
+    return ok & ~far & ~wide
+
+
 # --------------------------------------------------------------------------- interface
 
 
@@ -311,9 +367,10 @@ class Predictor(ABC):
         Agents in ``substitute (B, N)`` (default: any ``reason``) get
         :meth:`fallback`; agents flagged in ``reason`` but not in ``substitute``
         keep the predictor's own degraded prediction (e.g. GLK's constant velocity
-        for an agent off every lane). Real agents whose rows are non-finite or not
-        a valid mixture are substituted too and flagged ``invalid_output``; padding
-        agents get finite placeholders.
+        for an agent off every lane). Real agents whose rows are non-finite, not
+        a valid mixture or beyond the config's ``max_mean_distance`` /
+        ``max_sigma`` (:func:`sane_mixture_rows`) are substituted too and flagged
+        ``invalid_output``; padding agents get finite placeholders.
 
         Args:
             means (B, N, K, T, 2), covs (B, N, K, T, 2, 2), probs (B, N, K).
@@ -321,7 +378,10 @@ class Predictor(ABC):
         real = obs.agent_mask
         reason = {k: v & real for k, v in reason.items()}
         covs = 0.5 * (covs + covs.transpose(-1, -2))
-        bad = real & ~valid_mixture_rows(means, covs, probs)
+        c = self.config  # a user config not derived from PredictorConfig gets its defaults
+        bad = real & ~sane_mixture_rows(obs, means, covs, probs,
+                                        getattr(c, "max_mean_distance", PredictorConfig.max_mean_distance),
+                                        getattr(c, "max_sigma", PredictorConfig.max_sigma))
         reason["invalid_output"] = reason.get("invalid_output", torch.zeros_like(bad)) | bad
         flagged = torch.zeros_like(real)
         for v in reason.values():

@@ -71,7 +71,8 @@ class ConstantVelocityPredictor(Predictor):
     """Constant velocity (heading, speed), K modes, mode 0 with probability 1.
 
     Stateless. Fallback (``fallback_prediction``) for: ``short_history``,
-    ``stale``, ``non_finite``, ``invalid_output``.
+    ``stale``, ``non_finite``, ``invalid_output`` (non-finite or beyond
+    ``max_mean_distance`` / ``max_sigma``); it runs no model, so never ``model_error``.
     """
 
     config_class = ConstantVelocityConfig

@@ -48,7 +48,8 @@ from ..belief import gaussian_log_pdf_2d
 from ..config import ConfigError
 from ..observation import KEEP, LANE_NAMES, SceneObservation
 from ..types import _Batch, _shape
-from .base import Predictor, PredictorConfig, PredictorOutput, check_history, frame_covariance, register_predictor
+from .base import (Predictor, PredictorConfig, PredictorOutput, check_history, frame_covariance, generic_fallback,
+                   register_predictor)
 from .constant_velocity import constant_velocity_gaussian, growing_variance
 from .lanes import interpolate_polyline, project_to_polyline, segments, wrap_angle
 
@@ -217,11 +218,13 @@ class GLKPredictor(Predictor):
     position with the 1-step-ahead prediction made one step ``obs.dt`` before.
     ``state=None`` starts from the prior.
 
-    Fallbacks: ``short_history``, ``stale``, ``non_finite``, ``invalid_output`` get
-    ``fallback_prediction``; ``off_lane`` (farther than ``off_lane_factor`` widths
-    from every usable lane) and ``no_lane`` (no usable lane) get GLK's own
-    constant-velocity Gaussian on mode 0 with probability 1. A fallback agent's
-    probabilities are kept in the state, not updated.
+    Fallbacks: ``short_history``, ``stale``, ``non_finite``, ``invalid_output``
+    (including outputs beyond ``max_mean_distance`` / ``max_sigma``) get
+    ``fallback_prediction`` (GLK runs no external model: never ``model_error``);
+    ``off_lane`` (farther than ``off_lane_factor`` widths from every usable lane)
+    and ``no_lane`` (no usable lane) get GLK's own constant-velocity Gaussian
+    on mode 0 with probability 1. A fallback agent's probabilities are kept in
+    the state, not updated.
     """
 
     config_class = GLKConfig
@@ -350,5 +353,5 @@ class GLKPredictor(Predictor):
         reason = dict(hist.reason)
         reason["off_lane"] = off_lane
         reason["no_lane"] = no_lane
-        generic = reason["short_history"] | reason["stale"] | reason["non_finite"]
+        generic = generic_fallback(reason)
         return self.finish(obs, mean[:, :, :, :T], cov[:, :, :, :T], probs, reason, new_state, substitute=generic)

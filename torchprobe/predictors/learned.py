@@ -36,7 +36,10 @@ class LearnedPredictor(Predictor):
     ``neighbours`` nearest other agents (all from the one observation) through the
     checkpoint's MLP. Stateless; fallback for short_history / stale / non_finite
     agents as every predictor, and for invalid_output (a non-finite network
-    output). Garbage (NaN/Inf, |x| > MAX_ABS) in an older history step, another
+    output, or a mixture beyond the config's ``max_mean_distance`` /
+    ``max_sigma``, checked by :meth:`Predictor.finish` as for every predictor).
+    The network is the package's own, so an exception in it is a programming
+    error and raises (no ``model_error``). Garbage (NaN/Inf, |x| > MAX_ABS) in an older history step, another
     agent or the ego counts as unobserved: it never reaches the network."""
 
     config_class = LearnedConfig

@@ -38,7 +38,7 @@ import torch
 from ..config import ConfigError
 from ..observation import SceneObservation
 from ..types import _Batch, _shape
-from .base import Predictor, PredictorConfig, PredictorOutput, check_history, register_predictor
+from .base import Predictor, PredictorConfig, PredictorOutput, check_history, generic_fallback, register_predictor
 from .glk import GLKPredictor, GLKState
 
 Tensor = torch.Tensor
@@ -125,8 +125,9 @@ class SpeedModesPredictor(Predictor):
     """GLK's lane-keeping path with one mode per constant acceleration (see the
     module docstring). Stateful: pass the returned state to the next call.
 
-    Fallbacks are GLK's: agents GLK substitutes (short history, stale, non-finite)
-    get the wide fallback; off-lane agents follow GLK's constant-velocity path.
+    Fallbacks are GLK's: agents GLK substitutes (``GENERIC_REASONS``: short
+    history, stale, non-finite, invalid_output, model_error) get the wide
+    fallback; off-lane agents follow GLK's constant-velocity path.
     """
 
     config_class = SpeedModesConfig
@@ -194,7 +195,7 @@ class SpeedModesPredictor(Predictor):
             step_speed=torch.where(ok[..., None], v1[..., 0], state.step_speed), known=ok | (state.known & obs.agent_mask))
 
         reason = dict(base.reason)
-        generic = reason["short_history"] | reason["stale"] | reason["non_finite"] | reason["invalid_output"]
+        generic = generic_fallback(reason)  # short_history | stale | non_finite | invalid_output | model_error
         out = self.finish(obs, means, covs, probs, reason, new_state, substitute=generic)
         return PredictorOutput(mixture=out.mixture, fallback=out.fallback, reason=out.reason, state=new_state,
                                mode_log_likelihood=ll, mode_log_likelihood_mask=has)
