@@ -14,7 +14,7 @@ from torchprobe.observation import AgentLanes, SceneObservation
 from torchprobe.predictors import make_predictor
 from torchprobe.predictors.learned import DEFAULT_CHECKPOINT, LearnedPredictor
 from torchprobe.predictors.learned_model import (CHECKPOINT_VERSION, CheckpointError, ModelConfig, TrajectoryMLP,
-                                                 load_checkpoint, nearest_others, save_checkpoint)
+                                                 checkpoint_digest, load_checkpoint, nearest_others, save_checkpoint)
 from torchprobe.types import EgoState, GaussianMixture
 
 
@@ -132,6 +132,7 @@ def test_version_dt_and_weights_mismatch_refused(tmp_path):
         load_checkpoint(p)
     payload["version"] = CHECKPOINT_VERSION
     payload["state_dict"] = TrajectoryMLP(ModelConfig(hidden=8)).state_dict()
+    payload["sha256"] = checkpoint_digest(payload["config"], payload["state_dict"])  # signed, but the wrong size
     torch.save(payload, p)
     with pytest.raises(CheckpointError, match="weights do not match the architecture"):
         load_checkpoint(p)

@@ -16,9 +16,12 @@ points, K modes, T future steps.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import pickle
 import zipfile
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -30,8 +33,11 @@ from .lanes import interpolate_polyline, project_to_polyline
 
 Tensor = torch.Tensor
 
-#: Bumped whenever the checkpoint layout or the feature definition changes.
-CHECKPOINT_VERSION = 2
+#: Bumped whenever the checkpoint layout or the feature definition changes
+#: (3: a sha256 digest of the weights and config, checked on load).
+CHECKPOINT_VERSION = 3
+#: The checkpoint's ``format`` entry.
+CHECKPOINT_FORMAT = "torchprobe.learned_predictor"
 #: Lane points are sampled this far apart along each candidate lane [m] ...
 LANE_SPACING = 4.0
 #: Features of the ego and of each neighbour: [x, y, vx, vy] in the agent frame / 10, present flag.
@@ -260,13 +266,41 @@ class CheckpointError(ValueError):
     not fit what is asked of it."""
 
 
+def checkpoint_digest(config: Mapping, state_dict: Mapping) -> str:
+    """sha256 (hex) of a checkpoint's config and weights.
+
+    Hashed: the format and version, the config as JSON with sorted keys, then per
+    tensor in sorted name order its name, dtype, shape and raw bytes (C order, on
+    the CPU). A flipped bit in any weight, a changed config entry or a renamed,
+    added or removed tensor changes it.
+
+    Raises:
+        TypeError: the config is not JSON-serialisable or the state dict holds
+            something other than tensors.
+    """
+    h = hashlib.sha256()
+    h.update(f"{CHECKPOINT_FORMAT}\0{CHECKPOINT_VERSION}\0".encode())
+    h.update(json.dumps(dict(config), sort_keys=True, allow_nan=True).encode())
+    for name in sorted(state_dict):
+        t = state_dict[name]
+        if not isinstance(t, torch.Tensor):
+            raise TypeError(f"state_dict[{name!r}]: expected a tensor, got {type(t).__name__}")
+        t = t.detach().cpu().contiguous()
+        h.update(f"\0{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 def save_checkpoint(path: str | Path, model: TrajectoryMLP, extra: dict | None = None) -> None:
-    """Weights and the config they were trained for, loadable with weights_only=True."""
+    """Weights, the config they were trained for and their sha256
+    (:func:`checkpoint_digest`), loadable with weights_only=True."""
+    config, state = asdict(model.cfg), model.state_dict()
     payload = {
-        "format": "torchprobe.learned_predictor",
+        "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
-        "config": asdict(model.cfg),
-        "state_dict": model.state_dict(),
+        "config": config,
+        "state_dict": state,
+        "sha256": checkpoint_digest(config, state),
         "extra": dict(extra or {}),
     }
     Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -275,11 +309,13 @@ def save_checkpoint(path: str | Path, model: TrajectoryMLP, extra: dict | None =
 
 def load_checkpoint(path: str | Path, num_modes: int | None = None, horizon: int | None = None,
                     map_location="cpu") -> tuple[TrajectoryMLP, dict]:
-    """Load a checkpoint safely (``weights_only=True``) and check it fits.
+    """Load a checkpoint safely (``weights_only=True``), verify its digest and check it fits.
 
     Raises:
         CheckpointError: not a checkpoint (unreadable, not a torchprobe one, a
-            different version), or trained for a different K or T than asked.
+            different version, no digest), corrupt or modified (the sha256 of its
+            config and weights differs from the one stored), or trained for a
+            different K or T than asked.
     """
     path = Path(path)
     try:
@@ -295,11 +331,23 @@ def load_checkpoint(path: str | Path, num_modes: int | None = None, horizon: int
         else:
             why = f"{type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''}"
         raise CheckpointError(f"checkpoint {path}: not a valid torch checkpoint ({why})") from None
-    if not isinstance(payload, dict) or payload.get("format") != "torchprobe.learned_predictor":
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"checkpoint {path}: not a torchprobe learned-predictor checkpoint")
     if payload.get("version") != CHECKPOINT_VERSION:
         raise CheckpointError(
             f"checkpoint {path}: format version {payload.get('version')}, this torchprobe reads {CHECKPOINT_VERSION}")
+    stored = payload.get("sha256")
+    if not isinstance(stored, str):
+        raise CheckpointError(f"checkpoint {path}: no sha256 digest of its weights (not written by "
+                              f"torchprobe's save_checkpoint), refused")
+    if not isinstance(payload.get("config"), Mapping) or not isinstance(payload.get("state_dict"), Mapping):
+        raise CheckpointError(f"checkpoint {path}: config or state_dict missing or not a mapping")
+    try:
+        digest = checkpoint_digest(payload["config"], payload["state_dict"])
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"checkpoint {path}: cannot digest its config and weights ({e})") from None
+    if digest != stored:
+        raise CheckpointError(f"checkpoint {path}: digest mismatch: the file is corrupt or was modified")
     try:
         cfg = ModelConfig(**payload["config"])
     except TypeError as e:
