@@ -7,8 +7,12 @@ naming the field (with a close-match suggestion), never a silent default.
 """
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import difflib
+import functools
+import math
+import numbers
 import re
 import types
 import typing
@@ -71,11 +75,45 @@ class ConfigError(ValueError):
     """A config value or key that cannot be accepted; the message names the field."""
 
 
+#: The dotted path of the config being built by :func:`from_dict` ("config.planner"),
+#: so that a config checking itself names its fields as the YAML does.
+_PATH: contextvars.ContextVar[Optional[str]] = contextvars.ContextVar("torchprobe_config_path", default=None)
+
+
+class CheckedConfig:
+    """Base of the frozen config dataclasses: each checks itself on construction.
+
+    Built in Python or from YAML, a config gets the same checks: every field's
+    type (ints, finite floats, Literal names with a did-you-mean, tuple lengths;
+    a list becomes a tuple, an int a float), then the class's own
+    ``check(path)`` (ranges, consistency). A wrong config raises
+    :class:`ConfigError` naming ``Class.field`` (or ``config.section.field``
+    when loaded), and never runs.
+    """
+
+    def __post_init__(self) -> None:
+        path = _PATH.get() or type(self).__name__
+        hints = _type_hints(type(self))
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            coerced = _coerce(f"{path}.{f.name}", hints[f.name], value)
+            if coerced is not value:
+                object.__setattr__(self, f.name, coerced)
+        check = getattr(self, "check", None)
+        if check is not None:
+            check(path)
+
+
+@functools.lru_cache(maxsize=None)
+def _type_hints(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
 # --------------------------------------------------------------------------- objective
 
 
 @dataclass(frozen=True)
-class RiskConfig:
+class RiskConfig(CheckedConfig):
     """Mode risk r = p_k (1 + exp(-α W)) (DESIGN.md item 4)."""
 
     alpha: float = 0.25  # [1/m] exp(-αW) halves every ln2/α ≈ 2.8 m of Wasserstein distance
@@ -90,7 +128,7 @@ class RiskConfig:
 
 
 @dataclass(frozen=True)
-class BarrierConfig:
+class BarrierConfig(CheckedConfig):
     """Soft barrier softplus(-β (|x - μ|_{C^-1} - L r)) (DESIGN.md item 5)."""
 
     L: float = 4.0  # [σ] safe distance (paper "4 m"; the norm is Mahalanobis)
@@ -105,7 +143,7 @@ class BarrierConfig:
 
 
 @dataclass(frozen=True)
-class UtilityConfig:
+class UtilityConfig(CheckedConfig):
     """Tracking cost Σ |x - x̄|²_Q + |u|²_R with diagonal Q and R (DESIGN.md item 2)."""
 
     # [x (along) 1/m², y (across) 1/m², θ 1/rad², v s²/m²], the position error in
@@ -132,7 +170,7 @@ class UtilityConfig:
 
 
 @dataclass(frozen=True)
-class BehaviourConfig:
+class BehaviourConfig(CheckedConfig):
     """The ego's model of the agents (DESIGN.md items 6-7)."""
 
     rationality: float = 0.2  # λ [1/reward]; R sums 25 steps of m-scale features
@@ -150,7 +188,7 @@ class BehaviourConfig:
 
 
 @dataclass(frozen=True)
-class InfoConfig:
+class InfoConfig(CheckedConfig):
     """Information gain and its risk cutoff (DESIGN.md item 8)."""
 
     tau: float = 1.5  # cutoff threshold, on the scale below
@@ -162,7 +200,7 @@ class InfoConfig:
 
 
 @dataclass(frozen=True)
-class ObjectiveConfig:
+class ObjectiveConfig(CheckedConfig):
     """α1 utility + α2 safety - α3 Σ_i Info^i (DESIGN.md item 10)."""
 
     alpha1: float = 0.9  # utility weight (Table I)
@@ -193,7 +231,7 @@ class ObjectiveConfig:
 
 
 @dataclass(frozen=True)
-class BeliefConfig:
+class BeliefConfig(CheckedConfig):
     """Particle belief over φ (DESIGN.md item 9)."""
 
     num_particles: int = 100  # M
@@ -262,7 +300,7 @@ class BeliefConfig:
 
 
 @dataclass(frozen=True)
-class ChanceConfig:
+class ChanceConfig(CheckedConfig):
     """CC-MPC chance constraints (DESIGN.md Baselines, after Ren et al. 2023).
 
     Per agent, mode, step and pair of footprint circles (one on the ego, one on
@@ -302,7 +340,7 @@ class ChanceConfig:
 
 
 @dataclass(frozen=True)
-class SafetyConfig:
+class SafetyConfig(CheckedConfig):
     """The safety layer under every planner (DESIGN.md, Safety layer).
 
     Three parts, each over every agent mode whose probability is at least
@@ -353,7 +391,7 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
-class PlannerConfig:
+class PlannerConfig(CheckedConfig):
     """Adam MPC on the control sequence (DESIGN.md items 10-11).
 
     ``name`` picks one of the three planners that share this code path:
@@ -407,7 +445,7 @@ class PlannerConfig:
 
 
 @dataclass(frozen=True)
-class DemoConfig:
+class DemoConfig(CheckedConfig):
     """The main job for now: score candidate plans on a synthetic merge scene."""
 
     seed: int = 0
@@ -453,10 +491,14 @@ def _coerce(path: str, tp: Any, value: Any) -> Any:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{path}: expected a list, got {type(value).__name__} {value!r}")
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(f"{path}[{i}]", args[0], v) for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ConfigError(f"{path}: expected {len(args)} values, got {len(value)}: {list(value)}")
-        return tuple(_coerce(f"{path}[{i}]", a, v) for i, (a, v) in enumerate(zip(args, value)))
+            out = tuple(_coerce(f"{path}[{i}]", args[0], v) for i, v in enumerate(value))
+        else:
+            if len(value) != len(args):
+                raise ConfigError(f"{path}: expected {len(args)} values, got {len(value)}: {list(value)}")
+            out = tuple(_coerce(f"{path}[{i}]", a, v) for i, (a, v) in enumerate(zip(args, value)))
+        # the same object when nothing changed, so that a checked config is not rebuilt
+        same = isinstance(value, tuple) and all(a is b for a, b in zip(out, value))
+        return value if same else out
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(tp)
         if value is None and type(None) in args:
@@ -475,13 +517,15 @@ def _coerce(path: str, tp: Any, value: Any) -> Any:
             raise ConfigError(f"{path}: expected true/false, got {type(value).__name__} {value!r}")
         return value
     if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
             raise ConfigError(f"{path}: expected an integer, got {type(value).__name__} {value!r}")
-        return value
+        return value if type(value) is int else int(value)
     if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise ConfigError(f"{path}: expected a number, got {type(value).__name__} {value!r}")
-        return float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{path}: expected a finite number, got {value}")
+        return value if type(value) is float else float(value)
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{path}: expected a string, got {type(value).__name__} {value!r}")
@@ -495,7 +539,7 @@ def from_dict(cls, data: Mapping[str, Any], path: str = "config"):
     Missing keys take the dataclass default; unknown keys, wrong types and
     out-of-range values raise :class:`ConfigError` naming ``path.key``.
     """
-    hints = typing.get_type_hints(cls)
+    hints = _type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
     kwargs = {}
     for key, value in data.items():
@@ -504,10 +548,15 @@ def from_dict(cls, data: Mapping[str, Any], path: str = "config"):
             extra = f" (did you mean {hint[0]!r}?)" if hint else ""
             raise ConfigError(f"{path}.{key}: unknown key{extra}; known keys: {', '.join(names)}")
         kwargs[key] = _coerce(f"{path}.{key}", hints[key], value)
-    obj = cls(**kwargs)
-    check = getattr(obj, "check", None)
-    if check is not None:
-        check(path)
+    token = _PATH.set(path)
+    try:
+        obj = cls(**kwargs)
+    finally:
+        _PATH.reset(token)
+    if not isinstance(obj, CheckedConfig):  # a plain dataclass: its check is run here
+        check = getattr(obj, "check", None)
+        if check is not None:
+            check(path)
     return obj
 
 

@@ -14,10 +14,11 @@ from typing import Optional
 import torch
 
 from .barrier import precision_2x2
-from .behaviour import DISTANCE_FEATURE, reward_features
+from .behaviour import DISTANCE_FEATURE, NUM_FEATURES, reward_features
 from .config import ObjectiveConfig
 from .risk import ego_covariance, mode_bures_sq
-from .types import AgentReference, EgoState, GaussianMixture, ParticleBelief, _check_finite, _check_tensor
+from .types import (AgentReference, EgoState, GaussianMixture, ParticleBelief, _check_finite, _check_tensor,
+                    check_consistent)
 
 Tensor = torch.Tensor
 
@@ -82,20 +83,23 @@ def prepare_scene(ego: EgoState, reference: Tensor, prediction: GaussianMixture,
     if validate:
         ego.validate()
         prediction.validate()
-        _check_tensor("reference", reference, 3, (4,))
+        _check_tensor("reference", reference, 3, (4,), floating=True)
         _check_finite("reference", reference)
+        check_consistent({"ego.state": ego.state, "reference": reference, "prediction.means": prediction.means,
+                          "belief.particles": None if belief is None else belief.particles,
+                          "agents.speed": None if agents is None else agents.speed})
         B, T = ego.batch_size, prediction.horizon
         if tuple(reference.shape) != (B, T + 1, 4):
             raise ValueError(f"reference: expected shape {(B, T + 1, 4)} (B, T+1, 4), got {tuple(reference.shape)}")
         if prediction.batch_size != B:
             raise ValueError(f"prediction.means: expected batch {B}, got {prediction.batch_size}")
         if belief is not None:
-            belief.validate()
+            belief.validate(dim=NUM_FEATURES)
             if tuple(belief.particles.shape[:2]) != (B, prediction.num_agents):
                 raise ValueError(
                     f"particles: expected leading dims {(B, prediction.num_agents)}, got {tuple(belief.particles.shape)}")
         if agents is not None:
-            agents.validate(prediction.num_agents, T)
+            agents.validate(prediction.num_agents, T, batch_size=B)
     if cfg.alpha3 > 0 and (belief is None or agents is None):
         raise ValueError("belief/agents: both are required when objective.alpha3 > 0 (probing)")
 

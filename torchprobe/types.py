@@ -26,9 +26,16 @@ def _shape(t: Tensor) -> str:
     return "(" + ", ".join(str(s) for s in t.shape) + ")"
 
 
-def _check_tensor(name: str, t, ndim: int | None = None, last: tuple = ()) -> None:
+#: Largest magnitude accepted in positions, speeds and covariances [m, m/s, m²]:
+#: no road scene has more, and squares of more overflow float32.
+MAX_ABS = 1e6
+
+
+def _check_tensor(name: str, t, ndim: int | None = None, last: tuple = (), floating: bool = False) -> None:
     if not isinstance(t, torch.Tensor):
         raise ValueError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+    if floating and not t.is_floating_point():
+        raise ValueError(f"{name}: expected a floating-point tensor, got dtype {t.dtype}")
     if ndim is not None and t.dim() != ndim:
         raise ValueError(f"{name}: expected {ndim} dims, got shape {_shape(t)}")
     if last and tuple(t.shape[t.dim() - len(last):]) != tuple(last):
@@ -47,6 +54,33 @@ def _check_finite(name: str, t: Tensor, where: Optional[Tensor] = None) -> None:
             f"{name}: {int(bad.sum())} non-finite value(s) (NaN/Inf), first at index "
             f"{idx}: {t[idx].item()}"
         )
+
+
+def _check_magnitude(name: str, t: Tensor, where: Optional[Tensor] = None, bound: float = MAX_ABS) -> None:
+    bad = t.abs() > bound
+    if where is not None:
+        bad = bad & where
+    if bool(bad.any()):
+        idx = tuple(int(i) for i in bad.nonzero()[0])
+        raise ValueError(f"{name}: {int(bad.sum())} value(s) beyond ±{bound:g}, first at index {idx}: {t[idx].item():.3g}")
+
+
+def check_consistent(tensors: dict[str, Optional[Tensor]]) -> None:
+    """Raise ``ValueError`` unless every floating tensor given shares the first one's
+    dtype and device (``None`` entries are skipped); the message names the field."""
+    ref_name, ref = None, None
+    for name, t in tensors.items():
+        if t is None or not t.is_floating_point():
+            continue
+        if ref is None:
+            ref_name, ref = name, t
+            continue
+        if t.dtype != ref.dtype:
+            raise ValueError(f"{name}: dtype {t.dtype} differs from {ref_name}'s {ref.dtype} "
+                             f"(convert the inputs with .to(dtype=...))")
+        if t.device != ref.device:
+            raise ValueError(f"{name}: on device {t.device}, {ref_name} on {ref.device} "
+                             f"(move the inputs with .to(device=...))")
 
 
 def check_spd(name: str, covs: Tensor, where: Optional[Tensor] = None) -> None:
@@ -145,12 +179,12 @@ class GaussianMixture(_Batch):
         return self.means.shape[3]
 
     def validate(self) -> "GaussianMixture":
-        _check_tensor("means", self.means, 5, (2,))
+        _check_tensor("means", self.means, 5, (2,), floating=True)
         B, N, K, T, _ = self.means.shape
-        _check_tensor("covs", self.covs, 6, (2, 2))
+        _check_tensor("covs", self.covs, 6, (2, 2), floating=True)
         if tuple(self.covs.shape) != (B, N, K, T, 2, 2):
             raise ValueError(f"covs: expected shape {(B, N, K, T, 2, 2)}, got {_shape(self.covs)}")
-        _check_tensor("probs", self.probs, 3)
+        _check_tensor("probs", self.probs, 3, floating=True)
         if tuple(self.probs.shape) != (B, N, K):
             raise ValueError(f"probs: expected shape {(B, N, K)}, got {_shape(self.probs)}")
         _check_tensor("mask", self.mask, 2)
@@ -158,9 +192,14 @@ class GaussianMixture(_Batch):
             raise ValueError(f"mask: expected shape {(B, N)}, got {_shape(self.mask)}")
         if self.mask.dtype != torch.bool:
             raise ValueError(f"mask: expected dtype torch.bool, got {self.mask.dtype}")
+        check_consistent({"means": self.means, "covs": self.covs, "probs": self.probs})
+        if self.mask.device != self.means.device:
+            raise ValueError(f"mask: on device {self.mask.device}, means on {self.means.device}")
         m = self.mask
         _check_finite("means", self.means, m[:, :, None, None, None].expand_as(self.means))
+        _check_magnitude("means", self.means, m[:, :, None, None, None].expand_as(self.means))
         _check_finite("probs", self.probs, m[:, :, None].expand_as(self.probs))
+        _check_magnitude("covs", self.covs, m[:, :, None, None, None, None].expand_as(self.covs), MAX_ABS ** 2)
         check_spd("covs", self.covs, m[:, :, None, None].expand(B, N, K, T))
         neg = (self.probs < 0) & m[:, :, None]
         if bool(neg.any()):
@@ -199,8 +238,9 @@ class EgoState(_Batch):
         return self.state.shape[0]
 
     def validate(self) -> "EgoState":
-        _check_tensor("state", self.state, 2, (4,))
+        _check_tensor("state", self.state, 2, (4,), floating=True)
         _check_finite("state", self.state)
+        _check_magnitude("state", self.state)
         return self
 
 
@@ -221,9 +261,10 @@ class Plan(_Batch):
         return self.controls.shape[1]
 
     def validate(self) -> "Plan":
-        _check_tensor("controls", self.controls, 3, (2,))
+        _check_tensor("controls", self.controls, 3, (2,), floating=True)
         B, T, _ = self.controls.shape
-        _check_tensor("states", self.states, 3, (4,))
+        _check_tensor("states", self.states, 3, (4,), floating=True)
+        check_consistent({"controls": self.controls, "states": self.states})
         if tuple(self.states.shape) != (B, T + 1, 4):
             raise ValueError(f"states: expected shape {(B, T + 1, 4)}, got {_shape(self.states)}")
         _check_finite("controls", self.controls)
@@ -244,10 +285,14 @@ class AgentReference(_Batch):
     speed: Tensor
     path: Tensor
 
-    def validate(self, num_agents: Optional[int] = None, horizon: Optional[int] = None) -> "AgentReference":
-        _check_tensor("speed", self.speed, 2)
-        _check_tensor("path", self.path, 4, (2,))
+    def validate(self, num_agents: Optional[int] = None, horizon: Optional[int] = None,
+                 batch_size: Optional[int] = None) -> "AgentReference":
+        _check_tensor("speed", self.speed, 2, floating=True)
+        _check_tensor("path", self.path, 4, (2,), floating=True)
+        check_consistent({"speed": self.speed, "path": self.path})
         B, N = self.speed.shape
+        if batch_size is not None and B != batch_size:
+            raise ValueError(f"agents.speed: expected batch {batch_size} (the ego's), got shape {_shape(self.speed)}")
         if tuple(self.path.shape[:2]) != (B, N):
             raise ValueError(f"path: expected leading dims {(B, N)}, got {_shape(self.path)}")
         if num_agents is not None and N != num_agents:
@@ -256,6 +301,8 @@ class AgentReference(_Batch):
             raise ValueError(f"path: expected horizon {horizon}, got shape {_shape(self.path)}")
         _check_finite("speed", self.speed)
         _check_finite("path", self.path)
+        _check_magnitude("speed", self.speed)
+        _check_magnitude("path", self.path)
         return self
 
 
@@ -279,10 +326,17 @@ class ParticleBelief(_Batch):
     def dim(self) -> int:
         return self.particles.shape[3]
 
-    def validate(self) -> "ParticleBelief":
-        _check_tensor("particles", self.particles, 4)
-        B, N, M, _ = self.particles.shape
-        _check_tensor("log_weights", self.log_weights, 3)
+    def validate(self, dim: Optional[int] = None) -> "ParticleBelief":
+        """``dim``: the behaviour dimension D the model expects (None: any)."""
+        _check_tensor("particles", self.particles, 4, floating=True)
+        B, N, M, D = self.particles.shape
+        if dim is not None and D != dim:
+            raise ValueError(f"particles: expected D = {dim} behaviour weights per particle (the reward model's "
+                             f"features), got shape {_shape(self.particles)}")
+        if M < 1:
+            raise ValueError(f"particles: expected at least one particle, got shape {_shape(self.particles)}")
+        _check_tensor("log_weights", self.log_weights, 3, floating=True)
+        check_consistent({"particles": self.particles, "log_weights": self.log_weights})
         if tuple(self.log_weights.shape) != (B, N, M):
             raise ValueError(f"log_weights: expected shape {(B, N, M)}, got {_shape(self.log_weights)}")
         _check_finite("particles", self.particles)

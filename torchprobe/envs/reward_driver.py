@@ -76,7 +76,7 @@ from highway_env.road.road import LaneIndex, Road
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from ..config import ConfigError
+from ..config import CheckedConfig, ConfigError
 
 #: φ of an aggressive agent (paper Sec. V-A): speed, distance, lane keeping.
 PHI_AGGRESSIVE = (0.5, 0.25, 0.25)
@@ -93,7 +93,7 @@ def _default_candidates() -> tuple[float, ...]:
 
 
 @dataclass(frozen=True)
-class DriverConfig:
+class DriverConfig(CheckedConfig):
     """How a :class:`RewardDriver` evaluates its candidate accelerations."""
 
     horizon: float = 3.0  # [s] look-ahead of the reward sum (T = horizon / dt steps)
@@ -115,20 +115,20 @@ class DriverConfig:
     rear_weight: float = 0.0
     max_speed: float = 40.0  # [m/s] speed cap (highway-env's Vehicle.MAX_SPEED)
 
-    def __post_init__(self):
+    def check(self, path: str) -> None:
         steps = self.horizon / self.dt
         if self.dt <= 0 or self.horizon <= 0 or abs(steps - round(steps)) > 1e-6:
-            raise ConfigError(f"DriverConfig: horizon {self.horizon} s must be a positive multiple of dt {self.dt} s")
+            raise ConfigError(f"{path}: horizon {self.horizon} s must be a positive multiple of dt {self.dt} s")
         c = np.asarray(self.candidates, dtype=float)
         if c.ndim != 1 or c.size == 0 or np.any(np.diff(c) <= 0) or not np.any(c == 0.0):
-            raise ConfigError("DriverConfig: candidates must be ascending, distinct and include 0")
+            raise ConfigError(f"{path}: candidates must be ascending, distinct and include 0")
         for name in ("distance_cap", "vehicle_length", "vehicle_width", "max_speed"):
             if getattr(self, name) <= 0:
-                raise ConfigError(f"DriverConfig: {name} must be positive")
+                raise ConfigError(f"{path}: {name} must be positive")
         if self.lateral_weight < 0 or self.min_gap < 0:
-            raise ConfigError("DriverConfig: lateral_weight and min_gap must be non-negative")
+            raise ConfigError(f"{path}: lateral_weight and min_gap must be non-negative")
         if not 0.0 <= self.rear_weight <= 1.0:
-            raise ConfigError(f"DriverConfig: rear_weight must be in [0, 1], got {self.rear_weight!r}")
+            raise ConfigError(f"{path}: rear_weight must be in [0, 1], got {self.rear_weight!r}")
 
     @property
     def steps(self) -> int:

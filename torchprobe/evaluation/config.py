@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Mapping
 
-from ..config import ConfigError, PlannerConfig, load_config, to_dict
+from ..config import CheckedConfig, ConfigError, PlannerConfig, load_config, to_dict
 from ..runner.config import LoopConfig
 
 #: The planner names a run may list (PlannerConfig.name's choices).
@@ -29,7 +29,7 @@ EXECUTION_FIELDS = ("name", "batch_size", "workers", "backend", "ray_address", "
 
 
 @dataclass(frozen=True)
-class EvalConfig:
+class EvalConfig(CheckedConfig):
     """Every (planner, seed) for seeds first_seed .. first_seed + episodes - 1.
 
     Each planner runs the same seeds, hence the same scenes: the MC env draws its

@@ -23,6 +23,7 @@ from ..scene import PreparedScene, prepare_scene, repeat_scene, with_reference
 from ..types import AgentReference, EgoState, GaussianMixture, ParticleBelief
 from .fallback import braking_plan
 from .guesses import initial_guesses
+from .inputs import check_plan_inputs
 from .squash import centre_half, squash, unsquash
 
 Tensor = torch.Tensor
@@ -130,24 +131,21 @@ class Planner:
         """
         cfg = self.cfg
         oc = cfg.effective_objective()
+        if not isinstance(reference, torch.Tensor):
+            raise ValueError(f"reference: expected a torch.Tensor, got {type(reference).__name__}")
         if reference.dim() == 3:
             reference = reference[:, None]
         if reference.dim() != 4 or reference.shape[-1] != 4:
             raise ValueError(f"reference: expected (B, T+1, 4) or (B, C, T+1, 4), got {tuple(reference.shape)}")
         B, C = reference.shape[:2]
         use_belief = oc.alpha3 > 0
+        if validate:
+            check_plan_inputs(ego, reference, prediction, belief, agents, warm_start, candidate_cost)
         scene = prepare_scene(ego, reference[:, 0], prediction, oc,
                               belief if use_belief else None, agents if use_belief else None, validate=validate)
-        if validate and warm_start is not None and tuple(warm_start.shape) != (B, scene.horizon, 2):
-            raise ValueError(f"warm_start: expected shape {(B, scene.horizon, 2)}, got {tuple(warm_start.shape)}")
         T = scene.horizon
         dtype, device = scene.state0.dtype, scene.state0.device
         G = len(cfg.guesses)
-        if candidate_cost is not None:
-            if validate and tuple(candidate_cost.shape) != (B, C):
-                raise ValueError(f"candidate_cost: expected shape {(B, C)}, got {tuple(candidate_cost.shape)}")
-            if validate and not bool(torch.isfinite(candidate_cost).all()):
-                raise ValueError("candidate_cost: contains NaN or Inf")
 
         # rows: scene-major, then candidate reference, then guess
         rows = repeat_scene(scene, C * G)

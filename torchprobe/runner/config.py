@@ -9,12 +9,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal, Optional
 
-from ..config import BeliefConfig, ConfigError
+from ..config import BeliefConfig, CheckedConfig, ConfigError
 from .reference import ReferenceConfig
 
 
 @dataclass(frozen=True)
-class LoopConfig:
+class LoopConfig(CheckedConfig):
     """How the closed loop turns observations into the planner's inputs.
 
     predictor: a registered predictor name. ``glk_speed`` (GLK's lane path with

@@ -60,7 +60,7 @@ from typing import Literal, Optional
 
 import torch
 
-from ..config import ConfigError
+from ..config import CheckedConfig, ConfigError
 
 Tensor = torch.Tensor
 
@@ -70,7 +70,7 @@ UNUSED_CANDIDATE_COST = 1e6
 
 
 @dataclass(frozen=True)
-class ReferenceConfig:
+class ReferenceConfig(CheckedConfig):
     """How the runner builds the ego's reference."""
 
     desired_speed: Optional[float] = None  # [m/s] plain reference speed; None: the scene's v̄
@@ -136,26 +136,26 @@ class ReferenceConfig:
     route_speeds: tuple[float, ...] = (1.0, 0.5, 0.0)
     route_accel: float = 2.0  # [m/s²] largest speed change per second of a route candidate's speed profile
 
-    def __post_init__(self):
+    def check(self, path: str) -> None:
         for name in ("progress_weight", "switch_cost"):
             if not getattr(self, name) >= 0:
-                raise ConfigError(f"reference.{name}: expected a value >= 0, got {getattr(self, name)}")
+                raise ConfigError(f"{path}.{name}: expected a value >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.probe_lateral <= 1.0:
-            raise ConfigError(f"reference.probe_lateral: expected a fraction in [0, 1], got {self.probe_lateral}")
+            raise ConfigError(f"{path}.probe_lateral: expected a fraction in [0, 1], got {self.probe_lateral}")
         for name in ("lateral_time", "approach_time", "approach_speed", "align_distance", "slot_spacing",
                      "max_speed", "lane_tolerance", "route_accel"):
             if not getattr(self, name) > 0:
-                raise ConfigError(f"reference.{name}: expected a value > 0, got {getattr(self, name)}")
+                raise ConfigError(f"{path}.{name}: expected a value > 0, got {getattr(self, name)}")
         if self.desired_speed is not None and not self.desired_speed >= 0:
-            raise ConfigError(f"reference.desired_speed: expected a value >= 0, got {self.desired_speed}")
+            raise ConfigError(f"{path}.desired_speed: expected a value >= 0, got {self.desired_speed}")
         if not self.commit_time >= 0:
-            raise ConfigError(f"reference.commit_time: expected a value >= 0, got {self.commit_time}")
+            raise ConfigError(f"{path}.commit_time: expected a value >= 0, got {self.commit_time}")
         if not self.route_speeds or any(not 0 <= f <= 2 for f in self.route_speeds):
-            raise ConfigError(f"reference.route_speeds: expected fractions in [0, 2], got {self.route_speeds}")
+            raise ConfigError(f"{path}.route_speeds: expected fractions in [0, 2], got {self.route_speeds}")
         if self.hold not in ("origin", "current"):
-            raise ConfigError(f"reference.hold: expected 'origin' or 'current', got {self.hold!r}")
+            raise ConfigError(f"{path}.hold: expected 'origin' or 'current', got {self.hold!r}")
         if self.candidates not in ("gaps", "lane"):
-            raise ConfigError(f"reference.candidates: expected 'gaps' or 'lane', got {self.candidates!r}")
+            raise ConfigError(f"{path}.candidates: expected 'gaps' or 'lane', got {self.candidates!r}")
 
 
 def _smoothstep(t: Tensor, duration: float) -> Tensor:

@@ -1,0 +1,82 @@
+"""The planner's boundary: every input checked before a solve.
+
+One call, :func:`check_plan_inputs`, so that a wrong input is a ``ValueError``
+naming the field and what it saw, never a raw error from inside torch or a
+silently dropped candidate.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+from ..behaviour import NUM_FEATURES
+from ..types import (AgentReference, EgoState, GaussianMixture, ParticleBelief, _check_finite, _check_magnitude,
+                     _check_tensor, _shape, check_consistent)
+
+Tensor = torch.Tensor
+
+
+def _expect(name: str, value, cls) -> None:
+    if not isinstance(value, cls):
+        raise ValueError(f"{name}: expected a {cls.__name__}, got {type(value).__name__}")
+
+
+def check_plan_inputs(ego: EgoState, reference: Tensor, prediction: GaussianMixture,
+                      belief: Optional[ParticleBelief] = None, agents: Optional[AgentReference] = None,
+                      warm_start: Optional[Tensor] = None, candidate_cost: Optional[Tensor] = None) -> None:
+    """Raise ``ValueError`` naming the field unless the inputs fit together.
+
+    Args:
+        ego: EgoState (B, 4).
+        reference: (B, C, T+1, 4), every candidate checked (finite, in range).
+        prediction: GaussianMixture (B, N, K, T, ·).
+        belief: ParticleBelief (B, N, M, D = 3), checked whenever given.
+        agents: AgentReference (B, N, ·).
+        warm_start: (B, T, 2) finite controls.
+        candidate_cost: (B, C) finite selection costs.
+
+    Checks each type's own ``validate()``, then: floating point, one dtype and one
+    device across all inputs but ``candidate_cost``, the batch size B, the agent count N and the horizon T
+    everywhere, the behaviour dimension D against the reward model's.
+    """
+    _expect("ego", ego, EgoState)
+    _expect("prediction", prediction, GaussianMixture)
+    ego.validate()
+    prediction.validate()
+    B, N, T = ego.batch_size, prediction.num_agents, prediction.horizon
+    _check_tensor("reference", reference, 4, (4,), floating=True)
+    if tuple(reference.shape[:1]) + tuple(reference.shape[2:]) != (B, T + 1, 4):
+        raise ValueError(f"reference: expected shape (B={B}, C, T+1={T + 1}, 4), got {_shape(reference)}")
+    if reference.shape[1] < 1:
+        raise ValueError(f"reference: expected at least one candidate, got shape {_shape(reference)}")
+    _check_finite("reference", reference)
+    _check_magnitude("reference", reference)
+    if prediction.batch_size != B:
+        raise ValueError(f"prediction.means: expected batch {B} (the ego's), got {prediction.batch_size}")
+    if belief is not None:
+        _expect("belief", belief, ParticleBelief)
+        belief.validate(dim=NUM_FEATURES)
+        if tuple(belief.particles.shape[:2]) != (B, N):
+            raise ValueError(f"belief.particles: expected leading dims (B={B}, N={N}), "
+                             f"got {_shape(belief.particles)}")
+    if agents is not None:
+        _expect("agents", agents, AgentReference)
+        agents.validate(N, T, batch_size=B)
+    if warm_start is not None:
+        _check_tensor("warm_start", warm_start, 3, (2,), floating=True)
+        if tuple(warm_start.shape) != (B, T, 2):
+            raise ValueError(f"warm_start: expected shape {(B, T, 2)}, got {_shape(warm_start)}")
+        _check_finite("warm_start", warm_start)
+        _check_magnitude("warm_start", warm_start)
+    if candidate_cost is not None:
+        _check_tensor("candidate_cost", candidate_cost, 2, floating=True)
+        if tuple(candidate_cost.shape) != (B, reference.shape[1]):
+            raise ValueError(f"candidate_cost: expected shape {(B, reference.shape[1])}, got {_shape(candidate_cost)}")
+        _check_finite("candidate_cost", candidate_cost)
+    check_consistent({
+        "ego.state": ego.state, "reference": reference, "prediction.means": prediction.means,
+        "belief.particles": None if belief is None else belief.particles,
+        "agents.speed": None if agents is None else agents.speed,
+        "warm_start": warm_start,
+    })  # candidate_cost is not: a ranking, converted to the scores' dtype and device
