@@ -36,7 +36,7 @@ from typing import Any, Callable, ClassVar, Mapping, NamedTuple, Optional
 
 import torch
 
-from ..config import ConfigError, from_dict, to_dict
+from ..config import CheckedConfig, ConfigError, from_dict, to_dict
 from ..registry import registrar
 from ..observation import SceneObservation
 from ..types import GaussianMixture
@@ -56,7 +56,7 @@ GENERIC_REASONS = ("short_history", "stale", "non_finite", "invalid_output", "mo
 
 
 @dataclass(frozen=True)
-class PredictorConfig:
+class PredictorConfig(CheckedConfig):
     """Fields every predictor has. Subclass it (frozen) for a predictor's own fields.
 
     The fallback (see :func:`fallback_prediction`) is deliberately wide: it is used

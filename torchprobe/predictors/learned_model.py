@@ -28,6 +28,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from ..config import CheckedConfig, ConfigError
 from .adapter import LOG_SIGMA_MAX, LOG_SIGMA_MIN, RHO_LIMIT
 from .lanes import interpolate_polyline, project_to_polyline
 
@@ -47,7 +48,7 @@ CONTEXT_RANGE = 60.0
 
 
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(CheckedConfig):
     """Architecture and the input/output sizes it was trained for."""
 
     num_modes: int = 3  # K
@@ -57,6 +58,15 @@ class ModelConfig:
     hidden: int = 256  # width of the two hidden layers
     dt: float = 0.1  # [s] step of history and future
     neighbours: int = 2  # M nearest other agents whose current state is an input
+
+    def check(self, path: str) -> None:
+        for name in ("num_modes", "horizon", "history", "lane_points", "hidden"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{path}.{name}: expected an integer >= 1, got {getattr(self, name)}")
+        if self.neighbours < 0:
+            raise ConfigError(f"{path}.neighbours: expected an integer >= 0, got {self.neighbours}")
+        if not self.dt > 0:
+            raise ConfigError(f"{path}.dt: expected a value > 0, got {self.dt}")
 
     @property
     def input_size(self) -> int:
@@ -350,7 +360,7 @@ def load_checkpoint(path: str | Path, num_modes: int | None = None, horizon: int
         raise CheckpointError(f"checkpoint {path}: digest mismatch: the file is corrupt or was modified")
     try:
         cfg = ModelConfig(**payload["config"])
-    except TypeError as e:
+    except (TypeError, ConfigError) as e:
         raise CheckpointError(f"checkpoint {path}: bad config ({e})") from None
     if num_modes is not None and cfg.num_modes != num_modes:
         raise CheckpointError(f"checkpoint {path}: trained for K = {cfg.num_modes} modes, asked for K = {num_modes}")

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..config import CheckedConfig, ConfigError
 from .learned_model import (ModelConfig, TrajectoryMLP, build_features, mixture_nll, nearest_others,
                             save_checkpoint, to_agent_frame, training_loss)
 
@@ -32,7 +33,7 @@ Tensor = torch.Tensor
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(CheckedConfig):
     """Training hyperparameters."""
 
     epochs: int = 30
@@ -45,6 +46,21 @@ class TrainConfig:
     hidden: int = 256
     neighbours: int = 2  # M nearest other agents fed to the network
     wta_weight: float = 1.0  # weight of the winner-takes-all term (0: mixture NLL only)
+
+    def check(self, path: str) -> None:
+        for name in ("epochs", "batch_size", "threads", "hidden"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{path}.{name}: expected an integer >= 1, got {getattr(self, name)}")
+        for name in ("seed", "neighbours"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{path}.{name}: expected an integer >= 0, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ConfigError(f"{path}.lr: expected a value > 0, got {self.lr}")
+        for name in ("weight_decay", "wta_weight"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"{path}.{name}: expected a value >= 0, got {getattr(self, name)}")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ConfigError(f"{path}.val_fraction: expected a fraction in (0, 1), got {self.val_fraction}")
 
 
 def load_dataset(path: str | Path) -> dict[str, np.ndarray]:
