@@ -78,7 +78,7 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from ..config import ConfigError
 from .observe import vehicle_state
-from .scene_config import SceneConfigMixin
+from .scene_config import SceneConfigMixin, check_finite_fields
 from .scene_env import SceneEnv
 from .lane_change import EgoVehicle
 
@@ -169,6 +169,7 @@ class IntersectionRandomization:
     jitter_ego: bool = True  # also jitter the ego's initial s and speed
 
     def __post_init__(self):
+        check_finite_fields(self, "randomization.")
         for name in ("position_jitter", "speed_jitter"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float, np.floating)) and np.isfinite(v) and v >= 0):
@@ -233,6 +234,7 @@ class IntersectionConfig(SceneConfigMixin):
     show_trajectories: bool = False  # draw the vehicles' recent trails when rendering
 
     def __post_init__(self):
+        check_finite_fields(self, "")
         n = self.num_agents
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 0:
             raise ConfigError(f"num_agents: expected a non-negative integer, got {n!r}")

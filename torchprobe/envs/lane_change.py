@@ -49,7 +49,7 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from ..config import ConfigError
 from .observe import vehicle_state
-from .scene_config import SceneConfigMixin
+from .scene_config import SceneConfigMixin, check_finite_fields
 from .scene_env import SceneEnv
 from .reward_driver import PHI_AGGRESSIVE, PHI_DEFENSIVE, DriverConfig, RewardDriver
 
@@ -102,6 +102,7 @@ class Randomization:
     phi_min: float = 0.0  # [-] draws are clipped below at this (a negative weight would invert a feature)
 
     def __post_init__(self):
+        check_finite_fields(self, "randomization.")
         object.__setattr__(self, "phi_aggressive", _phi3("randomization.phi_aggressive", self.phi_aggressive))
         object.__setattr__(self, "phi_defensive", _phi3("randomization.phi_defensive", self.phi_defensive))
         for name in ("position_jitter", "speed_jitter", "phi_std"):
@@ -149,6 +150,7 @@ class LaneChangeConfig(SceneConfigMixin):
     show_trajectories: bool = False  # draw the vehicles' recent trails when rendering
 
     def __post_init__(self):
+        check_finite_fields(self, "")
         n = self.num_agents
         if not isinstance(n, (int, np.integer)) or n < 0:
             raise ConfigError(f"num_agents: expected a non-negative integer, got {n!r}")

@@ -32,6 +32,21 @@ def _build(name: str, cls: type, values: Mapping[str, Any]):
     return cls(**values)
 
 
+def check_finite_fields(obj, prefix: str = "") -> None:
+    """Raise ``ConfigError`` naming the field if any number in ``obj``'s fields
+    (or in a tuple of them, at any depth) is NaN or infinite."""
+
+    def walk(name: str, v) -> None:
+        if isinstance(v, (tuple, list)):
+            for i, x in enumerate(v):
+                walk(f"{name}[{i}]", x)
+        elif isinstance(v, (float, np.floating)) and not np.isfinite(v):
+            raise ConfigError(f"{prefix}{name}: expected a finite number, got {v}")
+
+    for f in dataclasses.fields(obj):
+        walk(f.name, getattr(obj, f.name))
+
+
 class SceneConfigMixin:
     """Mixed into the scene dataclasses (see the module docstring)."""
 
