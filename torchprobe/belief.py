@@ -56,26 +56,36 @@ def reweight(belief: ParticleBelief, log_likelihood: Tensor, mask: Optional[Tens
     return ParticleBelief(particles=belief.particles, log_weights=new)
 
 
-def effective_sample_size(belief: ParticleBelief) -> Tensor:
-    """ESS = 1 / Σ w_m², (B, N); M for uniform weights, 1 for a single particle."""
+def effective_sample_size(belief: ParticleBelief, validate: bool = True) -> Tensor:
+    """ESS = 1 / Σ w_m², (B, N); M for uniform weights, 1 for a single particle.
+
+    ``validate``: raise ``ValueError`` unless the belief is valid (normalised
+    weights: on unnormalised ones the formula is finite but wrong).
+    """
+    if validate:
+        belief.validate()
     return torch.exp(-torch.logsumexp(2.0 * belief.log_weights, dim=-1))
 
 
 def systematic_resample(belief: ParticleBelief, generator: Optional[torch.Generator] = None,
                         jitter_std: float | Tensor = 0.0, threshold: float = 1.0,
-                        mask: Optional[Tensor] = None) -> tuple[ParticleBelief, Tensor]:
+                        mask: Optional[Tensor] = None, validate: bool = True) -> tuple[ParticleBelief, Tensor]:
     """Systematic resampling of the rows whose ESS < threshold * M.
 
     One uniform offset per row, M evenly spaced positions in the weights' CDF.
     Resampled particles get Gaussian jitter (std ``jitter_std``, scalar or (D,))
-    and uniform weights; other rows are returned unchanged.
+    and uniform weights; other rows are returned unchanged. ``validate``: raise
+    ``ValueError`` unless the belief is valid (normalised weights; with every
+    weight -inf there is no distribution to draw from).
 
     Returns:
         (belief, resampled (B, N) bool)
     """
+    if validate:
+        belief.validate()
     B, N, M, D = belief.particles.shape
     dtype, device = belief.particles.dtype, belief.particles.device
-    do = effective_sample_size(belief) < threshold * M
+    do = effective_sample_size(belief, validate=False) < threshold * M
     if mask is not None:
         do = do & mask
     w = belief.log_weights.exp()
@@ -136,8 +146,13 @@ def rejuvenate(belief: ParticleBelief, mean: Tensor, cov: Tensor, rate: float,
     return ParticleBelief(particles=particles, log_weights=lw)
 
 
-def posterior_mean_cov(belief: ParticleBelief) -> tuple[Tensor, Tensor]:
-    """Weighted mean (B, N, D) and covariance (B, N, D, D) of the particles."""
+def posterior_mean_cov(belief: ParticleBelief, validate: bool = True) -> tuple[Tensor, Tensor]:
+    """Weighted mean (B, N, D) and covariance (B, N, D, D) of the particles.
+
+    ``validate``: raise ``ValueError`` unless the belief is valid (normalised weights).
+    """
+    if validate:
+        belief.validate()
     w = belief.log_weights.exp()[..., None]
     mean = (w * belief.particles).sum(dim=-2)
     c = belief.particles - mean[..., None, :]

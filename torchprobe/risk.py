@@ -41,7 +41,7 @@ def mode_bures_sq(ego_cov: Tensor, covs: Tensor) -> Tensor:
     """
     if ego_cov.dim() == 4:
         ego_cov = ego_cov[:, None, None]
-    return bures_sq(ego_cov, covs)
+    return bures_sq(ego_cov, covs, validate=False)  # the planner validated the prediction
 
 
 def mode_risk(ego_pos: Tensor, means: Tensor, probs: Tensor, bures2: Tensor, alpha: float) -> Tensor:

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import torch
 
+from .types import check_spd
+
 Tensor = torch.Tensor
 
 
@@ -52,33 +54,57 @@ def _bures_sq_general(cov1: Tensor, cov2: Tensor) -> Tensor:
     return (tr - 2.0 * cross).clamp_min(0.0)
 
 
-def bures_sq(cov1: Tensor, cov2: Tensor) -> Tensor:
+def bures_sq(cov1: Tensor, cov2: Tensor, validate: bool = True) -> Tensor:
     """Squared Bures distance ``tr C1 + tr C2 - 2 tr((C1^½ C2 C1^½)^½)``.
 
     Args:
         cov1, cov2: (..., n, n) SPD, broadcastable. n = 2 uses a closed form,
             other n a Cholesky + symmetric eigenvalue path.
+        validate: raise ``ValueError`` unless both are finite, symmetric and
+            positive definite (on a non-SPD input the formula returns finite
+            garbage, e.g. 0 for a non-symmetric one). Off in the planner's
+            inner loop, whose inputs were validated once.
     Returns:
         (...,) non-negative.
     """
+    if validate:
+        _check_covs(cov1, cov2)
     if cov1.shape[-1] == 2 and cov2.shape[-1] == 2:
         return _bures_sq_2x2(cov1, cov2)
     cov1, cov2 = torch.broadcast_tensors(cov1, cov2)
     return _bures_sq_general(cov1, cov2)
 
 
-def wasserstein2(mean1: Tensor, cov1: Tensor, mean2: Tensor, cov2: Tensor) -> Tensor:
+def wasserstein2(mean1: Tensor, cov1: Tensor, mean2: Tensor, cov2: Tensor, validate: bool = True) -> Tensor:
     """2-Wasserstein distance W (not W^2) between N(mean1, cov1) and N(mean2, cov2).
 
     Args:
         mean1, mean2: (..., n), broadcastable.
         cov1, cov2: (..., n, n) SPD, broadcastable with the means.
+        validate: raise ``ValueError`` unless the means are finite and the
+            covariances SPD (see :func:`bures_sq`).
     Returns:
         W: (...,) in the units of the means. Its gradient is finite (zero) where
         the two Gaussians coincide.
     """
+    if validate:
+        for name, m in (("mean1", mean1), ("mean2", mean2)):
+            if not m.is_floating_point():
+                raise ValueError(f"{name}: expected a floating-point tensor, got dtype {m.dtype}")
+            if not bool(torch.isfinite(m).all()):
+                raise ValueError(f"{name}: contains NaN or Inf")
+        _check_covs(cov1, cov2)
     d2 = ((mean1 - mean2) ** 2).sum(-1)
-    return safe_sqrt(d2 + bures_sq(cov1, cov2))
+    return safe_sqrt(d2 + bures_sq(cov1, cov2, validate=False))
+
+
+def _check_covs(cov1: Tensor, cov2: Tensor) -> None:
+    for name, c in (("cov1", cov1), ("cov2", cov2)):
+        if not c.is_floating_point():
+            raise ValueError(f"{name}: expected a floating-point tensor, got dtype {c.dtype}")
+        if c.dim() < 2 or c.shape[-1] != c.shape[-2]:
+            raise ValueError(f"{name}: expected (..., n, n) matrices, got shape {tuple(c.shape)}")
+        check_spd(name, c.detach())
 
 
 def wasserstein2_from_parts(mean_sq: Tensor, bures2: Tensor) -> Tensor:
