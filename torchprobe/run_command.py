@@ -80,10 +80,17 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def _append(fh, rows: list[dict]) -> None:
-    for d in rows:
-        fh.write(json.dumps(d) + "\n")
-    fh.flush()
-    os.fsync(fh.fileno())
+    """Write ``rows`` as JSON lines to ``fh`` (unbuffered binary: nothing is left in a
+    buffer to fail again on close), then fsync; an ``OSError`` names the file."""
+    view = memoryview("".join(json.dumps(d) + "\n" for d in rows).encode("utf-8"))
+    try:
+        while view:
+            view = view[fh.write(view):]  # a short write (the disk filling up) is followed by an error
+        os.fsync(fh.fileno())
+    except OSError as e:
+        if e.filename is None:
+            e.filename = fh.name
+        raise
 
 
 def run_scene(cfg: RunConfig, out_root: str | Path = "runs") -> tuple[Path, list]:
@@ -99,13 +106,20 @@ def run_scene(cfg: RunConfig, out_root: str | Path = "runs") -> tuple[Path, list
     groups = [(seeds[:cfg.video_episodes], True), (seeds[cfg.video_episodes:], False)]
     step = cfg.batch_size or len(seeds)
     results = []
-    with open(folder / "results.jsonl", "a", encoding="utf-8") as fh:
-        for group, render in groups:
-            for k in range(0, len(group), step):
-                batch = run_episodes(cfg.scene, cfg.planner, seeds=group[k:k + step], max_steps=cfg.max_steps,
-                                     record=cfg.dashboard, render=render and cfg.dashboard, loop=cfg.loop)
-                _append(fh, [r.to_dict() for r in batch])
-                results.extend(batch)
+    path = folder / "results.jsonl"
+    try:
+        with open(path, "ab", buffering=0) as fh:
+            for group, render in groups:
+                for k in range(0, len(group), step):
+                    batch = run_episodes(cfg.scene, cfg.planner, seeds=group[k:k + step], max_steps=cfg.max_steps,
+                                         record=cfg.dashboard, render=render and cfg.dashboard, loop=cfg.loop)
+                    _append(fh, [r.to_dict() for r in batch])
+                    results.extend(batch)
+    except OSError as e:  # e.g. disk full: say what the file holds
+        from .cli import add_note
+
+        add_note(e, f"{len(results)} of {len(seeds)} episodes were written to {path} before the error")
+        raise
     results.sort(key=lambda r: seeds.index(r.seed))
     return folder, results
 
@@ -191,8 +205,17 @@ def _cmd_run(args) -> int:
     if args.print_config:
         print(yaml.safe_dump(to_dict(cfg), sort_keys=False))
         return 0
+    from .cli import check_output_dir
+
+    check_output_dir(args.out_dir)
     folder, results = run_scene(cfg, args.out_dir)
-    report = write_report(folder, cfg, results)
+    try:
+        report = write_report(folder, cfg, results)
+    except OSError as e:
+        from .cli import add_note
+
+        add_note(e, f"writing the report of {folder}; its results.jsonl holds all {len(results)} episodes")
+        raise
     print(report["summary"])
     print(f"\nrun folder: {folder}")
     for f in report["files"]:

@@ -120,8 +120,10 @@ def _cmd_eval(args) -> int:
         print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")
         return 0
 
+    from ..cli import check_output_dir
     from .evaluate import EvalInterrupted, format_timing, run_evaluation
 
+    check_output_dir(args.run_dir if args.run_dir is not None else args.out_root)  # a file in the way: now
     argv = getattr(args, "_argv", None)
     try:
         out = run_evaluation(cfg, args.run_dir, resume=True, progress=not args.no_progress,

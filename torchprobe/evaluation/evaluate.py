@@ -53,7 +53,7 @@ from typing import Any, Iterator, Optional, Sequence
 
 import yaml
 
-from ..config import ConfigError, PlannerConfig, safe_load, to_dict
+from ..config import ConfigError, PlannerConfig, read_yaml_file, to_dict
 from ..runner.config import LoopConfig
 from .config import EXECUTION_FIELDS, EvalConfig, config_differences, fields_absent, load_eval_config
 from .store import ResultStore, episode_key
@@ -337,12 +337,25 @@ def default_folder(cfg: EvalConfig, runs_root: str | Path = "runs") -> Path:
 
 
 def _write_atomic(path: Path, text: str) -> None:
+    """``path`` holds ``text`` or, on any error (``OSError`` naming the file), what it
+    held before; the temporary file is removed."""
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        if e.filename is None:  # a failed write or fsync names no file
+            e.filename = str(tmp)
+        raise
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 def _config_yaml(cfg: EvalConfig) -> str:
@@ -359,7 +372,8 @@ def prepare_folder(cfg: EvalConfig, folder: Path, resume: bool = True) -> None:
     if saved_path.exists():
         if not resume:
             raise ConfigError(f"run folder {folder} exists; resume it, or choose another folder")
-        raw = safe_load(saved_path.read_text(encoding="utf-8")) or {}  # read once: loaded, and checked for absent fields
+        # read once: loaded, and checked for absent fields; a malformed file is a ConfigError naming it
+        raw = read_yaml_file(saved_path) or {}
         try:
             if not isinstance(raw, dict):
                 raise ConfigError(f"expected a mapping at the top level, got {type(raw).__name__}")
@@ -501,6 +515,18 @@ class EvalOutcome:
 
 def _write_outputs(cfg: EvalConfig, folder: Path, rows: list[dict], timing: dict, run: int, skipped: int,
                    total: int):
+    try:
+        return _write_tables(cfg, folder, rows, timing, run, skipped, total)
+    except OSError as e:  # the episodes are stored already: say so
+        from ..cli import add_note
+
+        add_note(e, f"writing the tables and dashboard of {folder}; its results.jsonl holds all {len(rows)} "
+                    f"episodes: run the same command again to rebuild them")
+        raise
+
+
+def _write_tables(cfg: EvalConfig, folder: Path, rows: list[dict], timing: dict, run: int, skipped: int,
+                  total: int):
     table = build_table(cfg, rows)
     summary = dict(name=cfg.name, folder=str(folder), scene=cfg.scene, planners=list(cfg.planners),
                    seeds=[cfg.first_seed, cfg.first_seed + cfg.episodes - 1],
@@ -537,6 +563,8 @@ def run_evaluation(cfg: EvalConfig, out_dir: str | Path | None = None, resume: b
         ConfigError: unknown scene or predictor, a folder with another config.
         EvalInterrupted: on Ctrl-C (the finished episodes are saved).
         RuntimeError: a chunk failed in its worker (the finished ones are saved).
+        OSError: a file could not be read or written (disk full...), naming it;
+            every episode stored before stays in results.jsonl, and running again resumes.
     """
     t0 = time.perf_counter()
     folder = Path(out_dir) if out_dir is not None else default_folder(cfg, runs_root)
@@ -585,7 +613,14 @@ def _run_chunks(cfg: EvalConfig, chunks: list[Chunk], store: ResultStore, folder
         got = sorted(episode_key(r) for r in rows)
         if got != sorted(chunk.keys()):  # a worker bug must not corrupt the store silently
             raise RuntimeError(f"worker returned episodes {got}, expected {sorted(chunk.keys())}")
-        store.append(rows)
+        try:
+            store.append(rows)
+        except OSError as e:  # disk full, file size limit...: the store kept every earlier episode intact
+            from ..cli import add_note
+
+            add_note(e, f"evaluation stopped: {skipped + ran} of {total} episodes are saved in {folder}; "
+                        f"run the same command again to resume")
+            raise
         ran += len(rows)
         bar.update(len(rows))
 
@@ -612,6 +647,13 @@ def _run_chunks(cfg: EvalConfig, chunks: list[Chunk], store: ResultStore, folder
                         store_chunk(chunk, rows)
             raise EvalInterrupted(folder, skipped + ran, total) from None
         except ChunkFailed as e:
+            from ..cli import add_note, user_error_message
+
+            if user_error_message(e.error) is not None:  # e.g. a damaged checkpoint: the worker's error as is
+                add_note(e.error, f"evaluation stopped (planner {e.chunk.planner}, seeds {e.chunk.seeds[0]}-"
+                                  f"{e.chunk.seeds[-1]}): {skipped + ran} of {total} episodes are saved in "
+                                  f"{folder}; run the same command again to resume")
+                raise e.error from e.error.__cause__  # (in a pool: the worker's traceback)
             raise RuntimeError(f"evaluation stopped: a chunk failed ({e}). {skipped + ran} of {total} episodes "
                                f"are saved in {folder}; run the same evaluation again to resume.") from e.error
         finally:

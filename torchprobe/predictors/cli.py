@@ -45,13 +45,18 @@ example (a few minutes on 2 CPU cores):
 
 def _user_errors(fn):
     """Report a bad file or value (ValueError: a recording or checkpoint that does not
-    fit, a bad size) as one line and exit code 2, from either entry point."""
+    fit, a bad size) as one line and exit code 2, from either entry point (with
+    ``--debug``: raised). An ``OSError`` (a path that cannot be read or written) is
+    reported the same way by :func:`torchprobe.cli.dispatch`."""
 
     def run(args) -> int:
         try:
             return fn(args)
         except ValueError as e:
-            print(f"torchprobe predictors {args.predictors_command}: error: {e}", file=sys.stderr)
+            if getattr(args, "debug", False):
+                raise
+            print(f"torchprobe predictors {args.predictors_command}: error: {' '.join(str(e).split())}",
+                  file=sys.stderr)
             return 2
 
     run.__name__ = run.__qualname__ = fn.__name__
@@ -61,7 +66,10 @@ def _user_errors(fn):
 
 @_user_errors
 def _cmd_record(args) -> int:
+    from ..cli import check_output_file
     from .recording import record
+
+    check_output_file(args.out)  # written at the end: a bad path must fail before the simulation
 
     s = record(args.out, args.episodes, args.seed, scene=args.scene, history=args.history, horizon=args.horizon,
                lane_points=args.lane_points, progress=not args.quiet, workers=args.workers, duration=args.duration)
@@ -73,7 +81,10 @@ def _cmd_record(args) -> int:
 
 @_user_errors
 def _cmd_train(args) -> int:
+    from ..cli import check_output_file
     from .training import TrainConfig, train
+
+    check_output_file(args.out)  # written at the end: a bad path must fail before training
 
     cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, val_fraction=args.val_fraction,
                       seed=args.seed, threads=args.threads, hidden=args.hidden, neighbours=args.neighbours,
@@ -90,7 +101,11 @@ def _cmd_train(args) -> int:
 
 @_user_errors
 def _cmd_bench(args) -> int:
+    from ..cli import check_output_file
     from .benchmark import benchmark
+
+    if args.out_dir:  # written at the end: a bad path must fail before the benchmark
+        check_output_file(os.path.join(args.out_dir, "prediction_benchmark.md"))
 
     kwargs = {"learned": {"checkpoint": args.checkpoint}} if args.checkpoint else {}
     r = benchmark(args.data, tuple(args.predictors), out_dir=args.out_dir, logdir=args.logdir,
