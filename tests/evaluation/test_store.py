@@ -1,7 +1,12 @@
 """ResultStore: durable appends, repair of a torn last line, errors elsewhere, duplicates."""
+import contextlib
+import errno
 import json
+import os
+import signal
 import subprocess
 import sys
+import warnings
 
 import pytest
 
@@ -109,3 +114,67 @@ def test_fsynced_appends_are_readable_by_another_process(tmp_path):
             "ResultStore(sys.argv[1]).append([dict(planner='cc_mpc', scene='MC', seed=7)])")
     subprocess.run([sys.executable, "-c", code, str(store.path)], timeout=30, check=True)
     assert ("cc_mpc", "MC", 7) in store.done_keys()
+
+
+# --------------------------------------------------------------------------- failed writes
+
+
+@contextlib.contextmanager
+def _file_size_limit(nbytes):
+    """Writes past ``nbytes`` fail as on a full disk: a short write, then OSError
+    (EFBIG; SIGXFSZ, which would kill the process, ignored). Only in this block."""
+    resource = pytest.importorskip("resource")
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    old = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, old)
+
+
+def test_a_failed_append_names_the_file_and_leaves_the_file_as_it_was(tmp_path):
+    store = ResultStore(tmp_path / "r.jsonl")
+    store.append([_row(seed=s) for s in range(3)])
+    before = store.path.read_bytes()
+    big = [_row(seed=s, pad="x" * 3000) for s in range(3, 6)]
+    with _file_size_limit(len(before) + 4000):  # the first row of the batch fits, the batch does not
+        with pytest.raises(OSError) as info:
+            store.append(big)
+    assert info.value.errno == errno.EFBIG and info.value.filename == str(store.path)
+    assert str(store.path) in str(info.value)
+    assert store.path.read_bytes() == before  # no part of the failed batch is kept
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing to repair
+        assert [r["seed"] for r in store.load()] == [0, 1, 2]
+    store.append(big)  # space again: the batch goes in whole
+    assert [r["seed"] for r in store.load()] == list(range(6))
+
+
+def test_a_failed_append_that_cannot_be_undone_leaves_only_a_torn_last_line(tmp_path, monkeypatch):
+    store = ResultStore(tmp_path / "r.jsonl")
+    store.append([_row(seed=0)])
+    before = store.path.read_bytes()
+
+    def refuse(fd, size):
+        raise OSError(errno.EIO, "I/O error")
+
+    monkeypatch.setattr(os, "ftruncate", refuse)
+    with _file_size_limit(len(before) + 40):
+        with pytest.raises(OSError, match="r.jsonl"):
+            store.append([_row(seed=1, pad="x" * 200)])
+    monkeypatch.undo()
+    assert len(store.path.read_bytes()) == len(before) + 40  # a cut-off line
+    with pytest.warns(StoreWarning, match="last line"):
+        assert [r["seed"] for r in store.load()] == [0]
+    assert store.path.read_bytes() == before
+    store.append([_row(seed=1)])
+    assert [r["seed"] for r in store.load()] == [0, 1]
+
+
+def test_a_results_file_that_cannot_be_opened_names_it(tmp_path):
+    (tmp_path / "r.jsonl").mkdir()
+    with pytest.raises(IsADirectoryError) as info:
+        ResultStore(tmp_path / "r.jsonl").append([_row()])
+    assert info.value.filename == str(tmp_path / "r.jsonl")

@@ -2,8 +2,11 @@
 
 One episode per line: the ``EpisodeResult.to_dict()`` dict, JSON, ``\\n``
 terminated. The file is only ever appended to (one ``write`` per batch of rows,
-then flush + ``os.fsync``), so a process killed at any moment leaves every
-earlier line intact and at most one torn line at the very end.
+then ``os.fsync``), so a process killed at any moment leaves every earlier line
+intact and at most one torn line at the very end. A write that fails (disk
+full, file size limit, I/O error) raises ``OSError`` naming the file, after
+truncating the file back to its size before that append: the earlier lines stay
+loadable and the failed batch is simply not stored.
 
 :meth:`ResultStore.load` repairs that case: a last line without its trailing
 newline, or one that is not valid JSON, is dropped with a :class:`StoreWarning`
@@ -17,6 +20,7 @@ line wins and a warning says how many were ignored.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import warnings
@@ -77,12 +81,33 @@ class ResultStore:
         # A torn line left by a killed writer must go before we append, else our
         # first line would be glued to it and become a corrupt middle line.
         self._drop_torn_tail()
-        data = "".join(lines).encode("utf-8")
-        with open(self.path, "ab") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+        self._write(b"".join(line.encode("utf-8") for line in lines))
         return len(lines)
+
+    def _write(self, data: bytes) -> None:
+        """Append ``data`` and fsync, or raise ``OSError`` (naming the file) with the
+        file as it was: on a failed write (disk full, file size limit, I/O error)
+        the bytes of this call that did get written are truncated away, so the file
+        never keeps part of a batch. Should even that fail, what is left is a torn
+        last line, which :meth:`load` drops."""
+        try:
+            fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_BINARY", 0), 0o666)
+        except OSError as e:
+            raise _named(e, self.path)
+        try:
+            start = os.lseek(fd, 0, os.SEEK_END)
+            try:
+                view = memoryview(data)
+                while view:  # unbuffered: a short write (the disk filling up) is followed by an error
+                    view = view[os.write(fd, view):]
+                os.fsync(fd)
+            except OSError as e:
+                with contextlib.suppress(OSError):
+                    os.ftruncate(fd, start)
+                    os.fsync(fd)
+                raise _named(e, self.path)
+        finally:
+            os.close(fd)
 
     def _drop_torn_tail(self) -> None:
         try:
@@ -153,6 +178,13 @@ class ResultStore:
             fh.truncate(size)
             fh.flush()
             os.fsync(fh.fileno())
+
+
+def _named(e: OSError, path: Path) -> OSError:
+    """``e`` naming ``path`` (``os.write`` / ``os.fsync`` errors name no file)."""
+    if e.filename is None:
+        e.filename = str(path)
+    return e
 
 
 def _parse(raw: bytes) -> tuple[dict | None, str | None]:
