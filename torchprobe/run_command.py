@@ -24,12 +24,12 @@ from typing import Optional
 
 import yaml
 
-from .config import ConfigError, PlannerConfig, load_config, to_dict
+from .config import CheckedConfig, ConfigError, PlannerConfig, load_config, to_dict
 from .runner.config import LoopConfig
 
 
 @dataclass(frozen=True)
-class RunConfig:
+class RunConfig(CheckedConfig):
     """One closed-loop run of a scene (presets: ``configs/scene_*.yaml``).
 
     scene: A.1, A.2, A.3, B.1, B.2, MC, or an intersection scene.
