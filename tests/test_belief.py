@@ -332,3 +332,25 @@ def test_rejuvenate_mask_and_zero_rate(rng):
     assert torch.equal(new.particles[~mask], old.particles[~mask])
     assert torch.equal(new.log_weights[~mask], old.log_weights[~mask])
     assert not torch.equal(new.particles[mask], old.particles[mask])
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _unnormalised():
+    return ParticleBelief(torch.rand(1, 2, 4, 3), torch.zeros(1, 2, 4))  # weights sum to 4
+
+
+def test_kernels_refuse_unnormalised_weights():
+    b = _unnormalised()
+    for f in (effective_sample_size, posterior_mean_cov, systematic_resample):
+        with pytest.raises(ValueError, match="log_weights: not normalised"):
+            f(b)
+    # unchecked, ESS would report 1/4 of a particle for four equal weights
+    assert float(effective_sample_size(b, validate=False)[0, 0]) == pytest.approx(0.25)
+
+
+def test_resample_refuses_all_weights_minus_inf():
+    b = ParticleBelief(torch.rand(1, 1, 5, 3), torch.full((1, 1, 5), -math.inf))
+    with pytest.raises(ValueError, match="log_weights: not normalised.*-inf"):
+        systematic_resample(b)

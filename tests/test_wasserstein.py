@@ -214,3 +214,27 @@ def test_w2_gradient_matches_finite_difference_of_reference(rng, random_spd, ref
         e[0, i] = h
         fd[0, i] = (ref_w2(m1 + e, c1, m2, c2) - ref_w2(m1 - e, c1, m2, c2))[0] / (2 * h)
     np.testing.assert_allclose(t1.grad.numpy(), fd, rtol=1e-5, atol=1e-7)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+@pytest.mark.parametrize("bad, match", [
+    ([[1.0, 2.0], [0.0, 1.0]], "cov1: not symmetric"),  # bures_sq of this gave 0
+    ([[1.0, 2.0], [2.0, 1.0]], "cov1: not positive definite"),  # symmetric, eigenvalues 3 and -1
+    ([[-1.0, 0.0], [0.0, 1.0]], "cov1: not positive definite"),
+    ([[float("nan"), 0.0], [0.0, 1.0]], "cov1: .*non-finite"),
+])
+def test_kernels_refuse_covariances_that_are_not_spd(bad, match):
+    c = torch.tensor(bad, dtype=torch.float64)
+    eye = torch.eye(2, dtype=torch.float64)
+    with pytest.raises(ValueError, match=match):
+        bures_sq(c, eye)
+    with pytest.raises(ValueError, match=match):
+        wasserstein2(torch.zeros(2, dtype=torch.float64), c, torch.zeros(2, dtype=torch.float64), eye)
+
+
+def test_wasserstein_refuses_non_finite_means():
+    eye = torch.eye(2)
+    with pytest.raises(ValueError, match="mean2: contains NaN"):
+        wasserstein2(torch.zeros(2), eye, torch.tensor([0.0, float("nan")]), eye)
