@@ -22,6 +22,7 @@ from tensorboard.plugins.hparams import metadata as hp_metadata  # noqa: E402
 from torchprobe.config import BeliefConfig, PlannerConfig  # noqa: E402
 from torchprobe.report.tensorboard import tensorboard_command, write_dashboard  # noqa: E402
 from torchprobe.runner.closed_loop import ClosedLoop  # noqa: E402
+from torchprobe.runner.config import LoopConfig  # noqa: E402
 
 STEPS = 8
 EP = "A.2_seed0"
@@ -36,7 +37,9 @@ def cfg(name):
 def results():
     out = []
     for name in PLANNERS:
-        loop = ClosedLoop("A.2", cfg(name), belief_cfg=BeliefConfig(num_particles=32), record=True, render=True)
+        loop = ClosedLoop("A.2", cfg(name), LoopConfig(predictor="glk", belief=BeliefConfig(num_particles=32),
+                                                    prefill_history=False, settle_time=None),
+                          record=True, render=True)
         out.extend(loop.run([0], max_steps=STEPS))
     return out
 

@@ -8,6 +8,7 @@ import torch
 from torchprobe.behaviour import reward_features
 from torchprobe.config import BeliefConfig, ObjectiveConfig
 from torchprobe.runner.belief_update import belief_mode_probs, update_belief
+from torchprobe.runner.config import LoopConfig
 from torchprobe.types import AgentReference, GaussianMixture, ParticleBelief
 
 D64 = torch.float64
@@ -167,7 +168,8 @@ def test_next_belief_update_uses_the_predictors_probabilities(monkeypatch):
 
     monkeypatch.setattr(cl, "belief_mode_probs", uniform)
     loop = cl.ClosedLoop("A.1", PlannerConfig(name="probing", iterations=2, guesses=("coast",)),
-                         belief_cfg=BeliefConfig(num_particles=16), record=False)
+                         LoopConfig(predictor="glk", belief=BeliefConfig(num_particles=16), prefill_history=False,
+                                    settle_time=None), record=False)
     loop.reset([0], max_steps=2)
     loop.step()
     assert torch.equal(loop._prev_pred.probs, seen["predictor_probs"])
@@ -192,8 +194,9 @@ def test_closed_loop_belief_sees_its_own_observation_model(monkeypatch, observat
         return real(belief, prediction, *args, **kw)
 
     monkeypatch.setattr(cl, "update_belief", spy)
-    loop = cl.ClosedLoop("B.1", PlannerConfig(name="probing", iterations=2, guesses=("coast",)), predictor="glk_speed",
-                         belief_cfg=BeliefConfig(num_particles=16, observation=observation), record=False)
+    loop = cl.ClosedLoop("B.1", PlannerConfig(name="probing", iterations=2, guesses=("coast",)),
+                         LoopConfig(belief=BeliefConfig(num_particles=16, observation=observation),
+                                    prefill_history=False, settle_time=None), record=False)
     loop.reset([0], max_steps=3)
     for _ in range(3):
         loop.step()

@@ -16,12 +16,15 @@ import torch
 
 from torchprobe.config import BeliefConfig, ConfigError, ObjectiveConfig, PlannerConfig
 from torchprobe.planner import Planner, braking_plan
-from torchprobe.runner import ClosedLoop, ReferenceConfig, gap_references, gap_slots, lane_reference, run_episodes
+from torchprobe.runner import (ClosedLoop, LoopConfig, ReferenceConfig, gap_references, gap_slots, lane_reference,
+                               run_episodes)
 from torchprobe.runner.belief_update import update_belief
 from torchprobe.types import AgentReference, GaussianMixture, ParticleBelief
 
 STEPS = 15
 BELIEF = BeliefConfig(num_particles=32)
+# the loop these mechanics were written against: plain GLK, no history prefill, no settle time
+LOOP = LoopConfig(predictor="glk", belief=BELIEF, prefill_history=False, settle_time=None)
 SCENES, SEEDS = ["A.1", "B.1"], [0, 1]  # mixed agent counts (3 and 2): padding is exercised
 
 
@@ -29,8 +32,8 @@ def cfg(name: str) -> PlannerConfig:
     return PlannerConfig(name=name, iterations=8, guesses=("warm", "coast"))
 
 
-def run(name, scenes=SCENES, seeds=SEEDS, **kw):
-    return run_episodes(scenes, cfg(name), seeds=seeds, belief_cfg=BELIEF, max_steps=STEPS, **kw)
+def run(name, scenes=SCENES, seeds=SEEDS, loop=LOOP, **kw):
+    return run_episodes(scenes, cfg(name), seeds=seeds, loop=loop, max_steps=STEPS, **kw)
 
 
 def comparable(r):
@@ -121,7 +124,8 @@ def test_same_seeds_repeat_exactly(probing_batch):
 
 
 def test_seed_drives_the_belief():
-    a, b = run("no_probing", scenes=["A.1", "A.1"], seeds=[0, 1], reference_cfg=ReferenceConfig(candidates="lane"))
+    a, b = run("no_probing", scenes=["A.1", "A.1"], seeds=[0, 1],
+               loop=dataclasses.replace(LOOP, reference=ReferenceConfig(candidates="lane")))
     assert not np.array_equal(a.phi_mean[0], b.phi_mean[0])  # different prior draws
 
 
@@ -155,7 +159,7 @@ class FlakyPlanner:
 
 def test_fallbacks_are_counted_and_brake():
     c = cfg("no_probing")
-    loop = ClosedLoop(["A.1", "A.3"], c, belief_cfg=BELIEF, planner=FlakyPlanner(c))
+    loop = ClosedLoop(["A.1", "A.3"], c, LOOP, planner=FlakyPlanner(c))
     r0, r1 = loop.run(seeds=[0, 0], max_steps=8)
     flagged = [k % 3 == 0 for k in range(8)]  # steps 0, 3, 6
     assert r1.fallbacks == 3 and list(r1.trajectory["fell_back"]) == flagged
@@ -167,8 +171,8 @@ def test_fallbacks_are_counted_and_brake():
 
 
 def test_finished_episode_leaves_the_batch():
-    loop = ClosedLoop(["A.2", "A.2"], cfg("no_probing"), belief_cfg=BELIEF,
-                      reference_cfg=ReferenceConfig(candidates="lane"))
+    loop = ClosedLoop(["A.2", "A.2"], cfg("no_probing"),
+                      dataclasses.replace(LOOP, reference=ReferenceConfig(candidates="lane")))
     loop.reset(seeds=[0, 5], max_steps=10)
     u = loop.episodes[0].env.unwrapped
     u.config["scene"] = u.scene.replace(duration=0.5)  # episode 0 times out after 5 steps
@@ -179,8 +183,8 @@ def test_finished_episode_leaves_the_batch():
     assert r0.steps == 5 and r0.truncated and r1.steps == 10
     assert batch[:5] == [2] * 5 and batch[5:] == [1] * 5
     assert r0.phi_mean.shape[0] == 6 and r1.phi_mean.shape[0] == 11
-    (alone,) = run_episodes("A.2", cfg("no_probing"), seeds=[5], belief_cfg=BELIEF, max_steps=10,
-                            reference_cfg=ReferenceConfig(candidates="lane"))
+    (alone,) = run_episodes("A.2", cfg("no_probing"), seeds=[5], max_steps=10,
+                            loop=dataclasses.replace(LOOP, reference=ReferenceConfig(candidates="lane")))
     # the batch shrinks from 2 rows to 1 mid-episode: float32 reductions may round differently
     assert_close(comparable(alone), comparable(r1))
 

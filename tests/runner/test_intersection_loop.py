@@ -6,15 +6,16 @@ import numpy as np
 import pytest
 
 from torchprobe.config import BeliefConfig, PlannerConfig
-from torchprobe.runner import run_episodes
+from torchprobe.runner import LoopConfig, run_episodes
 
 CFG = PlannerConfig(name="probing", iterations=6, guesses=("warm", "coast"))
 BELIEF = BeliefConfig(num_particles=32)
+LOOP = LoopConfig(predictor="glk", belief=BELIEF, prefill_history=False, settle_time=None)
 
 
 @pytest.fixture(scope="module")
 def batch():
-    return run_episodes("intersection_mc", CFG, seeds=[0, 1], belief_cfg=BELIEF, max_steps=8)
+    return run_episodes("intersection_mc", CFG, seeds=[0, 1], loop=LOOP, max_steps=8)
 
 
 def test_runs_with_route_candidates(batch):
@@ -28,7 +29,7 @@ def test_runs_with_route_candidates(batch):
 
 
 def test_batch_equals_single(batch):
-    single = run_episodes("intersection_mc", CFG, seeds=[1], belief_cfg=BELIEF, max_steps=8)[0]
+    single = run_episodes("intersection_mc", CFG, seeds=[1], loop=LOOP, max_steps=8)[0]
     a, b = batch[1].to_dict(timing=False), single.to_dict(timing=False)
     for k in a:
         if isinstance(a[k], float):
@@ -40,4 +41,4 @@ def test_batch_equals_single(batch):
 
 def test_scene_kinds_do_not_mix():
     with pytest.raises(ValueError, match="cannot share a batch"):
-        run_episodes(["A.1", "intersection"], CFG, seeds=[0, 0], belief_cfg=BELIEF, max_steps=1)
+        run_episodes(["A.1", "intersection"], CFG, seeds=[0, 0], loop=LOOP, max_steps=1)

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from ..belief import posterior_mean_cov
-from ..config import BeliefConfig, PlannerConfig
+from ..config import PlannerConfig
 from ..envs import make_env
 from ..envs.observe import HistoryBuffer, observe, stack_observations
 from ..observation import AgentLanes, SceneObservation
@@ -50,7 +50,7 @@ from .belief_update import (agent_reference, belief_mode_probs, executed_ego_pat
                             update_belief)
 from .metrics import EpisodeResult, episode_metrics
 from .config import LoopConfig
-from .reference import ReferenceConfig, build_reference, candidate_costs, unused_candidate_costs
+from .reference import build_reference, candidate_costs, unused_candidate_costs
 from .route import route_reference
 
 Tensor = torch.Tensor
@@ -142,41 +142,39 @@ class ClosedLoop:
         results = loop.run(seeds=[0, 0], max_steps=150)   # list[EpisodeResult]
 
     Args:
-        scenes: a lane-change scene name, or one per episode (mixed agent counts are
-            padded to the largest).
+        scenes: a scene name, or one per episode (mixed agent counts are padded to
+            the largest).
         planner_cfg: the planner's config (ignored when ``planner`` is given).
-        predictor: a registered predictor name (built with the planner's horizon and
-            dt) or a :class:`Predictor`.
-        belief_cfg, reference_cfg: the belief prior / filter and the reference. With
-            ``belief_cfg.observation == "speed_modes"`` the belief update runs on a
-            glk_speed predictor of its own (``belief_cfg.observation_accelerations``,
-            uniform prior), called beside ``predictor`` every step; the planner
-            still gets ``predictor``'s prediction.
-        env_overrides: LaneChangeConfig fields for every env (``make_env``).
-        history_length: H, observed history steps given to the predictor.
-        dtype, device: of every tensor in the loop (the envs are numpy float64).
+        loop: the loop's settings (:class:`LoopConfig`: predictor, history, belief,
+            reference, mode probabilities, settle time, history prefill); the one
+            set of defaults that ``torchprobe run``, ``torchprobe eval`` and
+            :func:`run_episodes` share. With ``loop.belief.observation ==
+            "speed_modes"`` the belief update runs on a glk_speed predictor of its
+            own, called beside the planner's predictor every step.
+        predictor: a :class:`Predictor` instance to use instead of ``loop.predictor``
+            (e.g. one built in Python around a user's model).
         planner: an object with the :meth:`Planner.plan` signature (tests inject
             one); default ``Planner(planner_cfg)``.
+        env_overrides: scene config fields for every env (``make_env``).
         record: keep the trajectories in each result.
         render: with ``record``, keep an ``rgb_array`` frame per step (for videos).
-        prefill_history: start each agent's history with its initial state run
-            backwards at constant velocity (:meth:`HistoryBuffer.backfill`).
-        settle_time: [s] end an episode this long after the ego first is wholly in
-            the target lane (None: run to the time limit); counts as truncated.
-        mode_probs: which mode probabilities the planner weighs the modes by:
-            "belief" (:func:`belief_mode_probs`: the predictor's probabilities
-            reweighted by how the believed φ react to the ego's intended motion),
-            "predictor" (as predicted), or "auto": belief for the planners that
-            keep a belief (probing, no_probing), predictor for cc_mpc (its
-            chance constraints are the paper's, on the predicted probabilities).
+        dtype, device: of every tensor in the loop (the envs are numpy float64).
+
+    ``loop.mode_probs`` picks the mode probabilities the planner weighs the modes
+    by: "belief" (:func:`belief_mode_probs`: the predictor's probabilities
+    reweighted by how the believed φ react to the ego's intended motion),
+    "predictor" (as predicted), or "auto": belief for the planners that keep a
+    belief (probing, no_probing), predictor for cc_mpc (its chance constraints
+    are the paper's, on the predicted probabilities).
     """
 
     def __init__(self, scenes: str | Sequence[str], planner_cfg: Optional[PlannerConfig] = None,
-                 predictor: str | Predictor = "glk", belief_cfg: Optional[BeliefConfig] = None,
-                 reference_cfg: Optional[ReferenceConfig] = None, env_overrides: Optional[dict] = None,
-                 history_length: int = 10, dtype=torch.float32, device="cpu", planner: Any = None,
-                 record: bool = True, render: bool = False, mode_probs: str = "auto",
-                 settle_time: Optional[float] = None, prefill_history: bool = False):
+                 loop: Optional[LoopConfig] = None, *, predictor: Optional[Predictor] = None, planner: Any = None,
+                 env_overrides: Optional[dict] = None, record: bool = True, render: bool = False,
+                 dtype=torch.float32, device="cpu"):
+        if loop is not None and not isinstance(loop, LoopConfig):
+            raise ValueError(f"loop: expected a LoopConfig, got {type(loop).__name__}")
+        self.loop = loop = loop or LoopConfig()
         self.scenes = [scenes] if isinstance(scenes, str) else list(scenes)
         self.planner = planner if planner is not None else Planner(planner_cfg or PlannerConfig())
         self.cfg: PlannerConfig = getattr(self.planner, "cfg", planner_cfg or PlannerConfig())
@@ -184,29 +182,27 @@ class ClosedLoop:
         # [m/s²] the loop's own braking fallback, never beyond the control bounds
         self._fallback_decel = min(abs(self.cfg.fallback_decel), -self.cfg.accel_bounds[0])
         T, dt = self.objective.horizon, self.objective.dt
-        self.predictor = (make_predictor(predictor, horizon=T, dt=dt) if isinstance(predictor, str) else predictor)
+        self.predictor = predictor if predictor is not None else make_predictor(loop.predictor, horizon=T, dt=dt)
         if self.predictor.horizon != T or abs(self.predictor.dt - dt) > 1e-9:
             raise ValueError(f"predictor: horizon {self.predictor.horizon} / dt {self.predictor.dt} do not match "
                              f"the planner's {T} / {dt}")
-        self.predictor_name = predictor if isinstance(predictor, str) else getattr(self.predictor, "name", "custom")
-        self.belief_cfg = belief_cfg or BeliefConfig()
+        self.predictor_name = loop.predictor if predictor is None else getattr(self.predictor, "name", "custom")
+        self.belief_cfg = bc = loop.belief
         # the belief's observation model: the planner's prediction, or speed modes of its own
-        bc = self.belief_cfg
         self.observer: Optional[Predictor] = None
         if bc.observation == "speed_modes":
             acc = tuple(bc.observation_accelerations)
             self.observer = make_predictor("glk_speed", horizon=T, dt=dt, num_modes=len(acc), accelerations=acc,
                                            prior=(1.0,) * len(acc), speed_sigma=bc.observation_speed_sigma)
-        self.reference_cfg = reference_cfg or ReferenceConfig()
+        self.reference_cfg = loop.reference
         self.env_overrides = dict(env_overrides or {})
-        self.history_length = int(history_length)
+        self.history_length = loop.history_length
         self.dtype, self.device = dtype, device
         self.record = record
         self.render = bool(render and record)
-        self.settle_time = settle_time
-        self.prefill_history = bool(prefill_history)
-        if mode_probs not in ("auto", "belief", "predictor"):
-            raise ValueError(f"mode_probs: expected 'auto', 'belief' or 'predictor', got {mode_probs!r}")
+        self.settle_time = loop.settle_time
+        self.prefill_history = loop.prefill_history
+        mode_probs = loop.mode_probs
         self._belief_probs = mode_probs == "belief" or (mode_probs == "auto" and self.cfg.name != "cc_mpc")
         self.batch_id = ""
         self.episodes: list[_Episode] = []
@@ -539,18 +535,15 @@ class ClosedLoop:
                 ep.env.close()
 
 
-def run_episodes(scene: str | Sequence[str], planner_cfg: PlannerConfig, predictor: str | Predictor = "glk",
-                 seeds: Sequence[int] = (0,), belief_cfg: Optional[BeliefConfig] = None,
-                 max_steps: Optional[int] = None, record: bool = True,
-                 reference_cfg: Optional[ReferenceConfig] = None, env_overrides: Optional[dict] = None,
-                 batch_size: Optional[int] = None, dtype=torch.float32, device="cpu",
-                 render: bool = False, mode_probs: str = "auto",
-                 loop: Optional[LoopConfig] = None) -> list[EpisodeResult]:
+def run_episodes(scene: str | Sequence[str], planner_cfg: PlannerConfig, seeds: Sequence[int] = (0,),
+                 loop: Optional[LoopConfig] = None, *, max_steps: Optional[int] = None,
+                 batch_size: Optional[int] = None, record: bool = True, render: bool = False,
+                 predictor: Optional[Predictor] = None, env_overrides: Optional[dict] = None,
+                 dtype=torch.float32, device="cpu") -> list[EpisodeResult]:
     """Run one episode per seed of ``scene`` (or of each scene, one per seed) in
-    closed loop, ``batch_size`` episodes per batch (None: all at once).
-
-    ``loop`` (a :class:`LoopConfig`), when given, sets the predictor, belief,
-    reference, mode probabilities and history length instead of the arguments.
+    closed loop, ``batch_size`` episodes per batch (None: all at once), with the
+    loop's settings ``loop`` (default ``LoopConfig()``, as ``torchprobe run``).
+    The other arguments are :class:`ClosedLoop`'s.
 
     Returns the results in the order of the seeds.
     """
@@ -559,15 +552,9 @@ def run_episodes(scene: str | Sequence[str], planner_cfg: PlannerConfig, predict
     if len(scenes) != len(seeds):
         raise ValueError(f"scene: expected one scene or {len(seeds)} (one per seed), got {len(scenes)}")
     step = batch_size or max(len(seeds), 1)
-    history_length, settle_time, prefill = 10, None, False
-    if loop is not None:
-        predictor, belief_cfg, reference_cfg = loop.predictor, loop.belief, loop.reference
-        mode_probs, history_length = loop.mode_probs, loop.history_length
-        settle_time, prefill = loop.settle_time, loop.prefill_history
     out: list[EpisodeResult] = []
     for k in range(0, len(seeds), step):
-        runner = ClosedLoop(scenes[k:k + step], planner_cfg, predictor, belief_cfg, reference_cfg, env_overrides,
-                            history_length=history_length, dtype=dtype, device=device, record=record, render=render,
-                            mode_probs=mode_probs, settle_time=settle_time, prefill_history=prefill)
+        runner = ClosedLoop(scenes[k:k + step], planner_cfg, loop, predictor=predictor, env_overrides=env_overrides,
+                            record=record, render=render, dtype=dtype, device=device)
         out.extend(runner.run(seeds[k:k + step], max_steps))
     return out
