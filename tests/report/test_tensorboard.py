@@ -79,8 +79,8 @@ def test_scalars(results, dashboard):
         tags = acc.Tags()["scalars"]
         for t in ("eval/success", "eval/collision", "eval/success_rate", "eval/mean_speed", "planner/fallbacks",
                   "planner/planner_ms", "timing/planner_ms", "timing/plan_s", "timing/sim_s", f"planner/a/{EP}",
-                  f"planner/omega/{EP}", f"planner/candidate/{EP}", f"belief/phi_hat/agent0/phi2/{EP}",
-                  f"predictor/probs/agent0/mode1/{EP}", "eval/min_gap", "planner/safety_interventions",
+                  f"planner/omega/{EP}", f"planner/candidate/{EP}", f"belief/phi_hat/vehicle1/phi2/{EP}",
+                  f"predictor/probs/vehicle1/mode1/{EP}", "eval/min_gap", "planner/safety_interventions",
                   f"planner/safety_intervened/{EP}"):
             assert t in tags, t
         assert acc.Scalars("eval/min_gap")[0].value == pytest.approx(r.min_gap, rel=1e-6)
@@ -102,7 +102,7 @@ def test_scalars(results, dashboard):
 def test_histograms(results, dashboard):
     log_dir, _ = dashboard
     acc = load(log_dir / "probing")
-    tag = f"belief/agent0/phi2/{EP}"
+    tag = f"belief/vehicle1/phi2/{EP}"
     assert tag in acc.Tags()["histograms"]
     hist = acc.Histograms(tag)
     assert [h.step for h in hist] == list(range(STEPS + 1))
@@ -163,7 +163,7 @@ def test_without_trajectories(results, tmp_path):
     files = write_dashboard(tmp_path, bare, videos=True)
     assert not files.gifs and set(files.runs) == set(PLANNERS)
     acc = load(tmp_path / "probing")
-    assert "eval/success" in acc.Tags()["scalars"] and "belief/final_phi2/agent0" in acc.Tags()["scalars"]
+    assert "eval/success" in acc.Tags()["scalars"] and "belief/final_phi2/vehicle1" in acc.Tags()["scalars"]
     assert not acc.Tags()["images"] and not acc.Tags()["histograms"]
     with pytest.raises(ValueError, match="results"):
         write_dashboard(tmp_path, [])

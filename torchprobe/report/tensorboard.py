@@ -24,15 +24,17 @@ phi2 safety, phi3 path weight):
   ``planner/planner_ms`` per episode; per control step of recorded episodes
   ``planner/a/{ep}`` [m/s²], ``planner/omega/{ep}`` [rad/s],
   ``planner/candidate/{ep}``, ``planner/fell_back/{ep}``,
-  ``planner/safety_intervened/{ep}``, ``planner/info/agent{i}/{ep}``.
-- ``belief/agent{i}/phi{d}/{ep}`` weighted particle histograms per step,
-  ``belief/phi_hat/agent{i}/phi{d}/{ep}`` posterior means per step,
-  ``belief/phi2/{ep}`` (paper Fig. 4); per episode ``belief/final_phi2/agent{i}``
-  and ``belief/phi2_abs_error/agent{i}``.
-- ``predictor/risk/{ep}`` (paper Fig. 2), ``predictor/probs/agent{i}/mode{k}/{ep}``.
+  ``planner/safety_intervened/{ep}``, ``planner/info/vehicle{n}/{ep}``.
+- ``belief/vehicle{n}/phi{d}/{ep}`` weighted particle histograms per step,
+  ``belief/phi_hat/vehicle{n}/phi{d}/{ep}`` posterior means per step,
+  ``belief/phi2/{ep}`` (paper Fig. 4); per episode ``belief/final_phi2/vehicle{n}``
+  and ``belief/phi2_abs_error/vehicle{n}``.
+- ``predictor/risk/{ep}`` (paper Fig. 2), ``predictor/probs/vehicle{n}/mode{k}/{ep}``.
 - ``timing/planner_ms`` per episode; ``timing/<stage>_s`` and ``timing/wall_s``
   per distinct batch (global step = batch index).
 - ``config``: the resolved config as YAML text.
+
+Vehicles are numbered from 1, trailing first, as in the figures and the README.
 
 Figures and images need the ``plots`` extra; without it they are skipped
 (listed in ``DashboardFiles.notes``) and the scalars / histograms are still written.
@@ -207,9 +209,9 @@ def _log_episodes(w, results: Sequence) -> None:
         true = np.asarray(r.agent_phi, dtype=float)
         if phi.ndim == 3 and phi.shape[0]:
             for i in range(phi.shape[1]):
-                w.add_scalar(f"belief/final_phi2/agent{i}", float(phi[-1, i, 1]), idx)
+                w.add_scalar(f"belief/final_phi2/vehicle{i + 1}", float(phi[-1, i, 1]), idx)
                 if true.ndim == 2 and i < true.shape[0]:
-                    w.add_scalar(f"belief/phi2_abs_error/agent{i}", abs(float(phi[-1, i, 1] - true[i, 1])), idx)
+                    w.add_scalar(f"belief/phi2_abs_error/vehicle{i + 1}", abs(float(phi[-1, i, 1] - true[i, 1])), idx)
 
 
 def _log_timing(w, results: Sequence) -> None:
@@ -254,10 +256,10 @@ def _log_steps(w, r, ep: str, hist_every: Optional[int], figures) -> None:
     info = traj.get("info")
     if info is not None:
         for (s, i), v in np.ndenumerate(np.asarray(info, dtype=float)):
-            w.add_scalar(f"planner/info/agent{i}/{ep}", v, s)
+            w.add_scalar(f"planner/info/vehicle{i + 1}/{ep}", v, s)
     phi = np.asarray(r.phi_mean, dtype=float)
     for (s, i, d), v in np.ndenumerate(phi):
-        w.add_scalar(f"belief/phi_hat/agent{i}/phi{d + 1}/{ep}", v, s)
+        w.add_scalar(f"belief/phi_hat/vehicle{i + 1}/phi{d + 1}/{ep}", v, s)
     parts, logw = traj.get("particles"), traj.get("log_weights")
     if parts is not None and logw is not None:
         parts, logw = np.asarray(parts, dtype=float), np.asarray(logw, dtype=float)
@@ -271,11 +273,11 @@ def _log_steps(w, r, ep: str, hist_every: Optional[int], figures) -> None:
                     lo, hi = lo - 1e-3, hi + 1e-3
                 edges = np.linspace(lo, hi, 31)  # one binning for all steps: shapes comparable over time
                 for s in steps:
-                    _weighted_histogram(w, f"belief/agent{i}/phi{d + 1}/{ep}", parts[s, i, :, d], logw[s, i], edges, s)
+                    _weighted_histogram(w, f"belief/vehicle{i + 1}/phi{d + 1}/{ep}", parts[s, i, :, d], logw[s, i], edges, s)
     probs = traj.get("probs")
     if probs is not None:
         for (s, i, k), v in np.ndenumerate(np.asarray(probs, dtype=float)):
-            w.add_scalar(f"predictor/probs/agent{i}/mode{k + 1}/{ep}", v, s)
+            w.add_scalar(f"predictor/probs/vehicle{i + 1}/mode{k + 1}/{ep}", v, s)
     if figures is None:
         return
     dt = _dt(r)
