@@ -95,7 +95,7 @@ def test_scalars(results, dashboard):
         a = acc.Scalars(f"planner/a/{EP}")
         assert [e.step for e in a] == list(range(STEPS))
         np.testing.assert_allclose([e.value for e in a], r.trajectory["controls"][:, 0], rtol=1e-5, atol=1e-6)
-        phi = acc.Scalars(f"belief/phi_hat/agent1/phi2/{EP}")
+        phi = acc.Scalars(f"belief/phi_hat/vehicle2/phi2/{EP}")
         np.testing.assert_allclose([e.value for e in phi], r.phi_mean[:, 1, 1], rtol=1e-5)
 
 
