@@ -5,5 +5,5 @@
 # `torchprobe run` (e.g. --scene A.1, --set planner.name=no_probing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+bash scripts/setup.sh plots  # figures and the GIF
 exec .venv/bin/torchprobe run "$@"
