@@ -178,3 +178,27 @@ def test_without_matplotlib(results, tmp_path, monkeypatch):
     acc = load(tmp_path / "probing")
     assert not acc.Tags()["images"] and acc.Tags()["histograms"] and files.gifs
     assert any("skipped" in n for n in files.notes)
+
+
+def test_custom_scalars_layout_shows_every_per_step_curve(results, dashboard):
+    """The layout's per-step charts match the tags written (each chart has every
+    planner's line), so the custom-scalars page is never empty."""
+    import re
+
+    from tensorboard.plugins.custom_scalar import layout_pb2
+
+    log_dir, _ = dashboard
+    acc = load(log_dir)
+    (event,) = acc.Tensors("custom_scalars__config__")
+    layout = layout_pb2.Layout.FromString(event.tensor_proto.string_val[0])
+    tags = {p: set(load(log_dir / p).Tags()["scalars"]) for p in PLANNERS}
+    (section,) = [c for c in layout.category if c.title == f"per step: {EP}"]
+    assert len(section.chart) >= 5
+    for chart in section.chart:
+        patterns = [re.compile(r) for r in chart.multiline.tag]
+        for p in PLANNERS:
+            hits = {t for t in tags[p] if any(rx.search(t) for rx in patterns)}
+            if chart.title.startswith("information") and p != "probing":
+                continue  # no information term without probing
+            assert hits, (chart.title, p)
+            assert all(t.endswith(EP) for t in hits)

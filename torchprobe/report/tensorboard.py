@@ -33,6 +33,9 @@ phi2 safety, phi3 path weight):
 - ``timing/planner_ms`` per episode; ``timing/<stage>_s`` and ``timing/wall_s``
   per distinct batch (global step = batch index).
 - ``config``: the resolved config as YAML text.
+- a custom-scalars layout in the root run (:func:`step_layout`; open
+  :data:`DASHBOARD_URL`): per recorded episode its per-step curves, every
+  planner's line in one chart.
 
 Vehicles are numbered from 1, trailing first, as in the figures and the README.
 
@@ -86,6 +89,33 @@ class DashboardFiles:
 def tensorboard_command(log_dir: Union[str, Path]) -> str:
     """``tensorboard --logdir <dir> --host 127.0.0.1`` (the path shell-quoted)."""
     return f"tensorboard --logdir {shlex.quote(str(log_dir))} --host 127.0.0.1"
+
+
+#: The page that opens on the per-step curves (the custom-scalars layout).
+DASHBOARD_URL = "http://127.0.0.1:6006/#custom_scalars"
+
+
+def step_layout(episodes: Sequence[str]) -> dict:
+    """The custom-scalars layout: per recorded episode, one section of per-step
+    charts, each chart with every planner's line (tags matched by regex)."""
+    layout = {}
+    for ep in episodes:
+        e = re.escape(ep)
+        layout[f"per step: {ep}"] = {
+            "acceleration [m/s²] and yaw rate [rad/s]": ["Multiline", [rf"^planner/a/{e}$", rf"^planner/omega/{e}$"]],
+            "φ̂₂ (safety weight) per vehicle": ["Multiline", [rf"^belief/phi_hat/vehicle\d+/phi2/{e}$"]],
+            "information gain per vehicle": ["Multiline", [rf"^planner/info/vehicle\d+/{e}$"]],
+            "mode probabilities": ["Multiline", [rf"^predictor/probs/vehicle\d+/mode\d+/{e}$"]],
+            "candidate reference": ["Multiline", [rf"^planner/candidate/{e}$"]],
+            "fallbacks and safety interventions": ["Multiline", [rf"^planner/fell_back/{e}$",
+                                                                 rf"^planner/safety_intervened/{e}$"]],
+        }
+    layout["per episode"] = {
+        "success and collision rate": ["Multiline", [r"^eval/success_rate$", r"^eval/collision_rate$"]],
+        "time to merge / cross [s]": ["Multiline", [r"^eval/time_to_merge$", r"^eval/time_to_cross$"]],
+        "least gap [m]": ["Multiline", [r"^eval/min_gap$", r"^eval/min_distance$"]],
+    }
+    return layout
 
 
 # --------------------------------------------------------------------------- helpers
@@ -397,6 +427,7 @@ def write_dashboard(log_dir: Union[str, Path], results: Sequence, config: Any = 
     # one metric set for every planner (NaN where undefined): the hparams table takes its columns from one run
     hp_metrics = {p: _hparam_metrics(g) for p, g in groups.items()}
     metric_keys = list(dict.fromkeys(k for m in hp_metrics.values() for k in m))
+    stepped: list[str] = []
     for planner, group in groups.items():
         run_dir = root / _safe_name(planner)
         files.runs[planner] = run_dir
@@ -413,12 +444,15 @@ def write_dashboard(log_dir: Union[str, Path], results: Sequence, config: Any = 
                 detailed = detailed[:max_detailed]
             for r, k in detailed:
                 _log_steps(w, r, k, hist_every, figures)
+                if k not in stepped:
+                    stepped.append(k)
                 if videos and r.trajectory.get("frames") is not None:
                     _log_video(w, r, k, run_dir, files, fps, video_scale, figures is not None)
             metrics = {k: hp_metrics[planner].get(k, math.nan) for k in metric_keys}
             w.add_hparams(_hparams(group, planner, cfgs), metrics, hparam_domain_discrete=domain, run_name="hparams")
-    if table_rows is not None:
-        with SummaryWriter(log_dir=str(root)) as w:
+    with SummaryWriter(log_dir=str(root)) as w:
+        w.add_custom_scalars(step_layout(stepped))
+        if table_rows is not None:
             w.add_text("eval/table", _table_markdown(table_rows), 0)
             if figures is not None:
                 w.add_figure("eval/metric_bars", figures.metric_bars(table_rows), 0)
