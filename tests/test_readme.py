@@ -1,19 +1,48 @@
-"""The README's Python examples run as printed (so the README cannot rot)."""
+"""The README's and the docs pages' Python examples run as printed (so they cannot rot),
+and the README's quick start is the two commands that set up, run and test."""
+import importlib
 import re
 from pathlib import Path
 
 import pytest
 
-README = Path(__file__).resolve().parents[1] / "README.md"
-BLOCKS = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+#: docs pages whose Python examples moved there from the README; they run here too
+DOCS_WITH_EXAMPLES = ["docs/planners.md", "docs/predictors.md", "docs/scenarios.md"]
+PYTHON = re.compile(r"```python\n(.*?)```", flags=re.S)
+
+BLOCKS = [("README.md", i, code) for i, code in enumerate(PYTHON.findall(README.read_text()))]
+for _page in DOCS_WITH_EXAMPLES:
+    BLOCKS += [(_page, i, code) for i, code in enumerate(PYTHON.findall((ROOT / _page).read_text()))]
 
 
 def test_readme_has_examples():
-    assert len(BLOCKS) >= 2
+    assert sum(1 for page, _, _ in BLOCKS if page == "README.md") >= 2
+    for page in DOCS_WITH_EXAMPLES:
+        assert any(p == page for p, _, _ in BLOCKS), f"{page} has no Python example"
 
 
-@pytest.mark.parametrize("index", range(len(BLOCKS)))
-def test_readme_example_runs(index):
-    code = BLOCKS[index].replace("batch_size=64", "batch_size=2")  # same code, smaller batch
+def test_quick_start_is_the_two_scripts():
+    text = README.read_text()
+    section = text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```bash\n(.*?)```", section, flags=re.S)
+    assert blocks == ["./scripts/run.sh\n./scripts/test.sh\n"]
+    for script in ("scripts/run.sh", "scripts/test.sh"):
+        assert (ROOT / script).is_file()
+
+
+def _controller_missing() -> bool:
+    try:
+        return not hasattr(importlib.import_module("torchprobe.control"), "ProbingController")
+    except ImportError:
+        return True
+
+
+@pytest.mark.parametrize("page, index, code", BLOCKS, ids=[f"{p}-{i}" for p, i, _ in BLOCKS])
+def test_example_runs(page, index, code):
+    if "torchprobe.control import ProbingController" in code and _controller_missing():
+        pytest.skip("torchprobe.control.ProbingController is not added yet (README: Your own environment)")
+    code = code.replace("batch_size=64", "batch_size=2")  # same code, smaller batch
     namespace: dict = {}
-    exec(compile(code, f"README.md python block {index}", "exec"), namespace)
+    exec(compile(code, f"{page} python block {index}", "exec"), namespace)
