@@ -73,10 +73,15 @@ def test_weighted_moments_known():
 def test_trajectory_plot(tmp_path):
     r = synthetic_result()
     fig = figures.trajectory_plot(r, steps=[0, 3], horizon_steps=[1, 4])
+    assert len(fig.axes) == 2  # one snapshot per step
+    for ax, s in zip(fig.axes, [0, 3]):
+        assert ax.yaxis_inverted()  # highway-env: y points down on screen
+        # an outline and a fill per (agent, mode, horizon step)
+        assert len(ax.patches) == 2 * N * K * 2
+        lo, hi = ax.get_xlim()  # a window around the ego at that step
+        assert lo == pytest.approx(r.trajectory["ego"][s, 0] + figures.WINDOW[0])
+        assert hi == pytest.approx(r.trajectory["ego"][s, 0] + figures.WINDOW[1])
     ax = fig.axes[0]
-    assert ax.yaxis_inverted()  # highway-env: y points down on screen
-    # an outline and a fill per (step, agent, mode, horizon step)
-    assert len(ax.patches) == 2 * 2 * N * K * 2
     w, h = ax.patches[0].width, ax.patches[0].height
     assert (w, h) == pytest.approx((4.0, 2.0))  # full axes of the 1-σ ellipse of diag(4, 1)
     alphas = sorted({round(p.get_alpha(), 3) for p in ax.patches if p.get_fill() is False})
@@ -142,3 +147,29 @@ def test_metric_bars_malformed():
         figures.metric_bars(ROWS, metrics=["nope"])
     with pytest.raises(ValueError, match="no summary rows"):
         figures.metric_bars([])
+
+
+def test_legends_name_the_modes():
+    r = synthetic_result()
+    r.trajectory["mode_names"] = ("keep lane", "left lane")
+    labels = {ln.get_label() for ln in figures.risk_figure(r).axes[0].lines}
+    assert {"vehicle 1, keep lane", "vehicle 2, left lane"} <= labels
+    fig = figures.trajectory_plot(r, steps=[1])
+    assert {"keep lane", "left lane"} <= {t.get_text() for t in fig.legends[0].get_texts()}
+
+
+def test_annotated_frames_put_a_panel_under_each_frame():
+    from torchprobe.report.annotate import annotated_frames
+
+    r = synthetic_result()
+    frames = np.full((S + 1, 40, 320, 3), 7, dtype=np.uint8)
+    r.trajectory["frames"] = frames
+    r.target_lane_y = 4.0
+    out = annotated_frames(r, panel_height=120, dpi=50)
+    assert out.shape == (S + 1, 40 + 120, 320, 3) and out.dtype == np.uint8
+    assert (out[:, :40] == 7).all()  # the frames themselves untouched
+    panel = out[:, 40:].astype(int)
+    assert (panel.std(axis=(1, 2, 3)) > 10).all()  # something drawn on every panel
+    assert not np.array_equal(panel[0], panel[-1])  # the view follows the episode
+    with pytest.raises(ValueError, match="frames"):
+        annotated_frames(SimpleNamespace(trajectory={k: v for k, v in r.trajectory.items() if k != "frames"}))

@@ -128,8 +128,12 @@ def test_images_and_video(results, dashboard):
             assert im.n_frames == r.steps + 1
             assert im.size == r.trajectory["frames"].shape[2:0:-1]
         H, W = r.trajectory["frames"].shape[1:3]
-        with Image.open(io.BytesIO(gif)) as im:  # the logged copy is half size (video_scale)
-            assert im.size == (round(W * 0.5), round(H * 0.5)) and im.n_frames == r.steps + 1
+        annotated = log_dir / r.planner / "videos" / f"{EP}_annotated.gif"
+        assert annotated in files.gifs
+        with Image.open(annotated) as im:  # each frame above its panel (260 px)
+            assert im.size == (W, H + 260) and im.n_frames == r.steps + 1
+        with Image.open(io.BytesIO(gif)) as im:  # the logged copy is the annotated one, half size (video_scale)
+            assert im.size == (round(W * 0.5), round((H + 260) * 0.5)) and im.n_frames == r.steps + 1
 
 
 def test_config_text_and_table(dashboard):

@@ -335,6 +335,11 @@ class Predictor(ABC):
         return self.config.horizon
 
     @property
+    def mode_names(self) -> tuple[str, ...]:
+        """K short names of the modes, for legends ("mode 1", ... unless a predictor knows better)."""
+        return tuple(f"mode {k + 1}" for k in range(self.num_modes))
+
+    @property
     def dt(self) -> float:
         """[s] spacing of the prediction steps."""
         return self.config.dt

@@ -290,6 +290,10 @@ class GLKPredictor(Predictor):
 
     # ------------------------------------------------------------------ predict
 
+    @property
+    def mode_names(self) -> tuple[str, ...]:
+        return ("keep lane", "left lane", "right lane")
+
     def predict(self, obs: SceneObservation, state: Optional[GLKState] = None) -> PredictorOutput:
         obs.validate(strict=False)
         c = self.config

@@ -149,6 +149,12 @@ class SpeedModesPredictor(Predictor):
                                step_speed=torch.zeros(B, N, K, **z),
                                known=torch.zeros(B, N, device=device, dtype=torch.bool))
 
+    @property
+    def mode_names(self) -> tuple[str, ...]:
+        def name(a: float) -> str:
+            return "hold" if a == 0 else f"{'yield' if a < 0 else 'close up'} ({a:+g} m/s²)"
+        return tuple(name(a) for a in self.config.accelerations)
+
     def predict(self, obs: SceneObservation, state: Optional[SpeedModesState] = None) -> PredictorOutput:
         c = self.config
         B, N = obs.agent_mask.shape

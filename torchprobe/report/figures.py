@@ -2,8 +2,9 @@
 
 - :func:`metric_bars`: one panel per metric, one bar per planner with its 95 %
   interval (from the long-format rows of ``EvalTable.to_dict()["records"]``).
-- :func:`trajectory_plot`: top view of one episode with the agents' predicted
-  modes (1-σ ellipses) and the ego's plan at chosen steps.
+- :func:`trajectory_plot`: snapshots of one episode (a window around the ego
+  at chosen steps) with the agents' predicted modes (1-σ ellipses) and the
+  ego's plan.
 - :func:`risk_figure`: each mode's peak risk along the chosen plan vs time
   (paper Fig. 2).
 - :func:`phi2_figure`: posterior mean ± 1 std of the safety weight φ₂ per
@@ -183,6 +184,12 @@ def _title(result) -> str:
     return " ".join(parts) + (f" seed {seed}" if seed is not None else "")
 
 
+def mode_names(traj: Mapping, K: int) -> list[str]:
+    """The recorded predictor's names of its K modes ("mode k" where unknown)."""
+    names = list(traj.get("mode_names") or ())
+    return names if len(names) == K else [f"mode {k + 1}" for k in range(K)]
+
+
 def draw_road(ax, centers: Sequence[float] = LANE_CENTERS, width: float = LANE_WIDTH) -> None:
     """Lane lines of a straight road along x: solid edges, dashed lane dividers."""
     edges = sorted({c - width / 2 for c in centers} | {c + width / 2 for c in centers})
@@ -192,24 +199,88 @@ def draw_road(ax, centers: Sequence[float] = LANE_CENTERS, width: float = LANE_W
                    zorder=0)
 
 
-def trajectory_plot(result, steps: Optional[Sequence[int]] = None, horizon_steps: Optional[Sequence[int]] = None,
-                    n_std: float = 1.0, ax=None, lane_centers: Sequence[float] = LANE_CENTERS,
-                    lane_width: float = LANE_WIDTH):
-    """Top view of one recorded episode, y axis pointing down as in the frames.
+#: [m] the local window of a snapshot panel, along x relative to the ego (behind, ahead)
+WINDOW = (-25.0, 45.0)
 
-    Draws the road, the ego's and agents' paths (ego (S+1, 4), agents
-    (S+1, N, 4)), and at each of ``steps`` (control steps in 0..S-1; default
-    three spread over the episode) the agents' predicted mode means
-    (pred_means (S, N, K, T, 2)) with ``n_std``-σ ellipses of pred_covs at
-    ``horizon_steps`` (indices into T; default T/4, T/2, T-1), drawn with an
-    opacity growing with the mode probability (probs (S, N, K)), and the ego's
-    chosen plan (plan (S, T+1, 4)) dashed.
-    """
-    traj = _trajectory(result)
-    _need(traj, "ego", "agents", "pred_means", "pred_covs", "probs", "plan")
+
+def draw_step(ax, traj: Mapping, s: int, horizon_steps: Sequence[int], n_std: float = 1.0,
+              names: Optional[Sequence[str]] = None, paths: bool = True) -> None:
+    """At control step ``s``: the ego and the agents (squares), their paths so far
+    (with ``paths``), each agent's predicted modes (line style per mode, opacity
+    growing with its probability) with ``n_std``-σ ellipses at ``horizon_steps``,
+    and the ego's chosen plan (dashed black)."""
     _, Ellipse = _plt()
     ego, agents = np.asarray(traj["ego"]), np.asarray(traj["agents"])
     means, covs, probs, plan = (np.asarray(traj[k]) for k in ("pred_means", "pred_covs", "probs", "plan"))
+    N, K = means.shape[1:3]
+    colors, ls = _colors(N), ["-", "--", ":", "-."]
+    if paths:
+        ax.plot(ego[: s + 1, 0], ego[: s + 1, 1], "-", color="black", lw=1.5, alpha=0.5)
+    ax.plot(plan[s, :, 0], plan[s, :, 1], "--", color="black", lw=1.2, alpha=0.9)
+    ax.plot(ego[s, 0], ego[s, 1], "s", color="black", ms=6)
+    for i in range(N):
+        if paths:
+            ok = np.isfinite(agents[: s + 1, i, :2]).all(-1)
+            ax.plot(agents[: s + 1][ok, i, 0], agents[: s + 1][ok, i, 1], "-", color=colors[i], lw=1.2, alpha=0.5)
+        ax.plot(agents[s, i, 0], agents[s, i, 1], "s", color=colors[i], ms=6)
+        for k in range(K):
+            p = float(probs[s, i, k])
+            if not np.isfinite(p) or not np.isfinite(means[s, i, k]).all():
+                continue
+            a = 0.05 + 0.9 * min(max(p, 0.0), 1.0)  # faint for unlikely modes, never invisible
+            ax.plot(means[s, i, k, :, 0], means[s, i, k, :, 1], ls[k % len(ls)], color=colors[i], alpha=a, lw=1)
+            for t in horizon_steps:
+                w, h, ang = covariance_ellipse(covs[s, i, k, t], n_std)
+                # outlines with a light fill: metre-scale ellipses of neighbouring agents overlap
+                ax.add_patch(Ellipse(tuple(means[s, i, k, t]), 2 * w, 2 * h, angle=ang, facecolor=colors[i],
+                                     edgecolor=colors[i], alpha=a, lw=0.8, fill=False))
+                ax.add_patch(Ellipse(tuple(means[s, i, k, t]), 2 * w, 2 * h, angle=ang, facecolor=colors[i],
+                                     alpha=0.08 * a, lw=0))
+
+
+def _legend_handles(ax, N: int, names: Sequence[str]) -> None:
+    colors, ls = _colors(N), ["-", "--", ":", "-."]
+    ax.plot([], [], "s", color="black", label="ego")
+    ax.plot([], [], "--", color="black", lw=1.2, label="ego plan")
+    for i in range(N):
+        ax.plot([], [], "s", color=colors[i], label=f"vehicle {i + 1}")
+    for k, name in enumerate(names):
+        ax.plot([], [], ls[k % len(ls)], color="0.3", lw=1, label=name)
+
+
+def local_limits(ax, traj: Mapping, s: int, lane_centers: Sequence[float], lane_width: float,
+                 straight: bool = True) -> None:
+    """A window around the ego at step ``s``, true proportions, y pointing down."""
+    x, y = (float(v) for v in np.asarray(traj["ego"])[s, :2])
+    if straight:
+        half = lane_width / 2
+        ax.set_xlim(x + WINDOW[0], x + WINDOW[1])
+        ax.set_ylim(max(lane_centers) + half + 1, min(lane_centers) - half - 1)
+    else:  # intersections: a square around the ego
+        r = max(-WINDOW[0], WINDOW[1]) * 0.6
+        ax.set_xlim(x - r, x + r)
+        ax.set_ylim(y + r, y - r)
+    ax.set_aspect("equal", adjustable="datalim" if not straight else "box")
+
+
+def trajectory_plot(result, steps: Optional[Sequence[int]] = None, horizon_steps: Optional[Sequence[int]] = None,
+                    n_std: float = 1.0, ax=None, lane_centers: Sequence[float] = LANE_CENTERS,
+                    lane_width: float = LANE_WIDTH):
+    """Snapshots of one recorded episode, y axis pointing down as in the frames.
+
+    One panel per control step of ``steps`` (0..S-1; default three spread over
+    the episode), each a window around the ego at that step in true proportions
+    (:data:`WINDOW` along the road): the road, the paths so far (ego (S+1, 4),
+    agents (S+1, N, 4)), the agents' predicted mode means (pred_means
+    (S, N, K, T, 2)) with ``n_std``-σ ellipses of pred_covs at ``horizon_steps``
+    (indices into T; default T/4, T/2, T-1), drawn with an opacity growing with
+    the mode probability (probs (S, N, K)), and the ego's chosen plan (plan
+    (S, T+1, 4)) dashed. Modes are named as the predictor names them
+    (``mode_names``). With ``ax``, every step is drawn on that one axes instead.
+    """
+    traj = _trajectory(result)
+    _need(traj, "ego", "agents", "pred_means", "pred_covs", "probs", "plan")
+    means = np.asarray(traj["pred_means"])
     S, N, K, T = means.shape[:4]
     if steps is None:
         steps = sorted(set(np.linspace(0, max(S - 1, 0), min(3, S)).round().astype(int).tolist())) if S else []
@@ -218,51 +289,34 @@ def trajectory_plot(result, steps: Optional[Sequence[int]] = None, horizon_steps
             raise ValueError(f"steps: {s} is outside 0..{S - 1} (control steps of this episode)")
     if horizon_steps is None:
         horizon_steps = sorted({max(T // 4 - 1, 0), T // 2 - 1, T - 1})
-    fig = None
-    if ax is None:
-        fig = _figure((11, 3.6))
-        ax = fig.add_subplot()
-    draw_road(ax, lane_centers, lane_width)
-    colors = _colors(N)
-    ax.plot(ego[:, 0], ego[:, 1], "-", color="black", lw=2, label="ego")
-    ax.plot(ego[0, 0], ego[0, 1], "o", color="black", ms=4)
-    for i in range(N):
-        ok = np.isfinite(agents[:, i, :2]).all(-1)
-        ax.plot(agents[ok, i, 0], agents[ok, i, 1], "-", color=colors[i], lw=1.5, label=f"vehicle {i + 1}")
-    ls = ["-", "--", ":", "-."]
-    for s in steps:
-        ax.plot(plan[s, :, 0], plan[s, :, 1], "--", color="black", lw=1, alpha=0.8)
-        ax.plot(ego[s, 0], ego[s, 1], "s", color="black", ms=5)
-        for i in range(N):
-            ax.plot(agents[s, i, 0], agents[s, i, 1], "s", color=colors[i], ms=5)
-            for k in range(K):
-                p = float(probs[s, i, k])
-                if not np.isfinite(p) or not np.isfinite(means[s, i, k]).all():
-                    continue
-                a = 0.05 + 0.9 * min(max(p, 0.0), 1.0)  # faint for unlikely modes, never invisible
-                ax.plot(means[s, i, k, :, 0], means[s, i, k, :, 1], ls[k % len(ls)], color=colors[i], alpha=a, lw=1)
-                for t in horizon_steps:
-                    w, h, ang = covariance_ellipse(covs[s, i, k, t], n_std)
-                    # outlines with a light fill: metre-scale ellipses of neighbouring agents overlap
-                    ax.add_patch(Ellipse(tuple(means[s, i, k, t]), 2 * w, 2 * h, angle=ang, facecolor=colors[i],
-                                         edgecolor=colors[i], alpha=a, lw=0.8, fill=False))
-                    ax.add_patch(Ellipse(tuple(means[s, i, k, t]), 2 * w, 2 * h, angle=ang, facecolor=colors[i],
-                                         alpha=0.08 * a, lw=0))
-    ax.plot([], [], "--", color="black", lw=1, label="ego plan")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    half = lane_width / 2
-    ax.set_ylim(max(lane_centers) + half + 1, min(lane_centers) - half - 1)  # inverted: y points down on screen
-    xs = np.concatenate([ego[:, 0], agents[..., 0].ravel(), plan[..., 0].ravel() if S else []])
-    xs = xs[np.isfinite(xs)]
-    if xs.size:
-        ax.set_xlim(xs.min() - 5, xs.max() + 5)
-        # true proportions while the scene is short; a long episode would be a sliver
-        if xs.max() - xs.min() + 10 <= 12 * (max(lane_centers) - min(lane_centers) + lane_width + 2):
-            ax.set_aspect("equal", adjustable="box")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), fontsize=7, ncol=N + 2, frameon=False)
-    ax.set_title(f"{_title(result)}: predictions at steps {list(steps)}", fontsize=10)
-    return fig if fig is not None else ax.figure
+    names = mode_names(traj, K)
+    straight = np.isfinite(float(getattr(result, "target_lane_y", 0.0) or 0.0))
+    dt = float(getattr(result, "dt", 0.1) or 0.1)
+    if ax is not None:
+        draw_road(ax, lane_centers, lane_width)
+        for s in steps:
+            draw_step(ax, traj, s, horizon_steps, n_std, names, paths=s == steps[-1])
+        _legend_handles(ax, N, names)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), fontsize=7, ncol=N + 2 + K, frameon=False)
+        ax.invert_yaxis()
+        return ax.figure
+    rows = max(len(steps), 1)
+    fig = _figure((9, 2.1 * rows + 0.8) if straight else (4.2 * rows, 4.8))
+    axes = fig.subplots(rows, 1, squeeze=False).ravel() if straight else fig.subplots(1, rows, squeeze=False).ravel()
+    for a, s in zip(axes, steps):
+        if straight:
+            draw_road(a, lane_centers, lane_width)
+        draw_step(a, traj, s, horizon_steps, n_std, names)
+        local_limits(a, traj, s, lane_centers, lane_width, straight)
+        a.set_title(f"t = {s * dt:.1f} s", fontsize=9)
+        a.set_ylabel("y [m]")
+        a.grid(alpha=0.2)
+    axes[-1].set_xlabel("x [m]")
+    _legend_handles(axes[-1], N, names)
+    fig.legend(*axes[-1].get_legend_handles_labels(), loc="outside lower center", fontsize=7, ncol=N + 2 + K,
+               frameon=False)
+    fig.suptitle(f"{_title(result)}: predictions and plan", fontsize=10)
+    return fig
 
 
 # --------------------------------------------------------------------------- risk (Fig. 2)
@@ -282,9 +336,10 @@ def risk_figure(result, dt: float = 0.1, threshold: Optional[float] = None, ax=N
         ax = fig.add_subplot()
     t = np.arange(S) * dt
     colors, ls = _colors(N), ["-", "--", ":", "-."]
+    names = mode_names(traj, K)
     for i in range(N):
         for k in range(K):
-            ax.plot(t, risk[:, i, k], ls[k % len(ls)], color=colors[i], lw=1.3, label=f"vehicle {i + 1}, mode {k + 1}")
+            ax.plot(t, risk[:, i, k], ls[k % len(ls)], color=colors[i], lw=1.3, label=f"vehicle {i + 1}, {names[k]}")
     if threshold is not None:
         ax.axhline(threshold, color="red", lw=1, ls="-.", label=f"threshold {threshold:g}")
     ax.set_xlabel("time [s]")

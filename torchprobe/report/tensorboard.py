@@ -318,10 +318,16 @@ def _log_steps(w, r, ep: str, hist_every: Optional[int], figures) -> None:
         w.add_figure(f"eval/trajectory/{ep}", figures.trajectory_plot(r), 0)
 
 
-def _log_video(w, r, ep: str, run_dir: Path, files: DashboardFiles, fps: float, scale: float, plots_ok: bool) -> None:
+def _log_video(w, r, ep: str, run_dir: Path, files: DashboardFiles, fps: float, scale: float, plots_ok: bool,
+               annotate: bool = True) -> None:
     frames = _video.check_frames(r.trajectory["frames"], "trajectory['frames']")
     vdir = run_dir / "videos"
     files.gifs.append(_video.write_gif(frames, vdir / f"{ep}.gif", fps))
+    if annotate and plots_ok and all(r.trajectory.get(k) is not None for k in ("pred_means", "plan")):
+        from .annotate import annotated_frames
+
+        frames = annotated_frames(r)  # the dashboard shows the annotated one
+        files.gifs.append(_video.write_gif(frames, vdir / f"{ep}_annotated.gif", fps))
     if _video.mp4_available():
         files.mp4s.append(_video.write_mp4(frames, vdir / f"{ep}.mp4", fps))
     elif not any("mp4" in n for n in files.notes):
@@ -383,7 +389,7 @@ def _table_markdown(rows: Sequence[Mapping]) -> str:
 def write_dashboard(log_dir: Union[str, Path], results: Sequence, config: Any = None,
                     table_rows: Optional[Sequence[Mapping]] = None, videos: bool = True,
                     max_detailed: Optional[int] = 10, hist_every: Optional[int] = None, fps: float = 10.0,
-                    video_scale: float = 0.5) -> DashboardFiles:
+                    video_scale: float = 0.5, annotate: bool = True) -> DashboardFiles:
     """Write the dashboard of ``results`` (EpisodeResults of one or more planners).
 
     Args:
@@ -404,6 +410,9 @@ def write_dashboard(log_dir: Union[str, Path], results: Sequence, config: Any = 
         fps: video frame rate [1/s] (10 = real time at dt = 0.1 s).
         video_scale: size of the GIF logged to TensorBoard relative to the
             frames (the files beside keep full size).
+        annotate: also write ``<episode>_annotated.gif``, each frame above a
+            panel of the predictions, the plan and the belief
+            (:mod:`torchprobe.report.annotate`), and log that one.
     """
     from torch.utils.tensorboard import SummaryWriter
 
@@ -447,7 +456,7 @@ def write_dashboard(log_dir: Union[str, Path], results: Sequence, config: Any = 
                 if k not in stepped:
                     stepped.append(k)
                 if videos and r.trajectory.get("frames") is not None:
-                    _log_video(w, r, k, run_dir, files, fps, video_scale, figures is not None)
+                    _log_video(w, r, k, run_dir, files, fps, video_scale, figures is not None, annotate)
             metrics = {k: hp_metrics[planner].get(k, math.nan) for k in metric_keys}
             w.add_hparams(_hparams(group, planner, cfgs), metrics, hparam_domain_discrete=domain, run_name="hparams")
     with SummaryWriter(log_dir=str(root)) as w:

@@ -499,7 +499,8 @@ class ClosedLoop:
                             in_target_lane=np.array(ep.in_lane), crashed=np.array(ep.crashed, dtype=bool),
                             fell_back=np.array(ep.fell_back, dtype=bool),
                             safety_intervened=np.array(ep.safety_intervened, dtype=bool),
-                            info=np.stack(ep.info)[:, : ep.num_agents] if S else np.zeros((0, ep.num_agents)))
+                            info=np.stack(ep.info)[:, : ep.num_agents] if S else np.zeros((0, ep.num_agents)),
+                            mode_names=tuple(getattr(self.predictor, "mode_names", ())))
                 n = ep.num_agents
                 for k, v in ep.extra.items():
                     if v and k != "plan" and k != "frames":

@@ -226,7 +226,8 @@ class EpisodeResult:
             plan, probs (S, N, K), pred_means (S, N, K, T, 2), pred_covs (S, N, K, T, 2, 2)
             the predictions, plan (S, T+1, 4) the chosen plans, particles
             (S+1, N, M, D) and log_weights (S+1, N, M) the belief after each update,
-            and with ``render`` frames (S+1, H, W, 3) uint8; else None.
+            mode_names (K,) the predictor's names of its modes, and with ``render``
+            frames (S+1, H, W, 3) uint8; else None.
     """
 
     scene: str
