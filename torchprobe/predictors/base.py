@@ -378,7 +378,13 @@ class Predictor(ABC):
         ``invalid_output``; padding agents get finite placeholders.
 
         Args:
-            means (B, N, K, T, 2), covs (B, N, K, T, 2, 2), probs (B, N, K).
+            obs: the observation predicted from.
+            means: (B, N, K, T, 2) the predictor's mode means.
+            covs: (B, N, K, T, 2, 2) its covariances.
+            probs: (B, N, K) its mode probabilities.
+            reason: name -> (B, N) bool, why agents fall back.
+            state: the predictor's state to return.
+            substitute: (B, N) bool, the agents that get the fallback (default: any ``reason``).
         """
         real = obs.agent_mask
         reason = {k: v & real for k, v in reason.items()}
