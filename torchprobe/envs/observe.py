@@ -29,7 +29,9 @@ its geometry (exact on the straight road). :func:`stack_observations` concatenat
 
 A :class:`HistoryBuffer` keeps the last H states per agent. Agents keep their
 slot for as long as they are on the road (by identity), new ones take the first
-free slot, and a vehicle that leaves frees its slot and its history. Call
+free slot, and a vehicle that leaves frees its slot and its history. With more
+vehicles on the road than slots, the ones nearest the ego are kept (the others
+are treated as absent: their slot and history are freed). Call
 :func:`observe` once per control step (it records the current states unless
 it has already seen this simulation step); a new episode (a new ``road``
 object after ``reset``) clears the buffer by itself.
@@ -76,14 +78,16 @@ class HistoryBuffer:
         """The vehicle in each slot now (None where empty)."""
         return list(self._slots)
 
-    def record(self, vehicles: Sequence) -> None:
+    def record(self, vehicles: Sequence, ego=None) -> None:
         """Append one entry: the current state of each vehicle in ``vehicles``.
 
         Vehicles already in a slot keep it; new ones take the first free slot
-        (in the order given); slots whose vehicle is absent are freed.
-        Raises ValueError when there are more vehicles than slots.
+        (in the order given); slots whose vehicle is absent are freed. With more
+        vehicles than slots only the ``num_agents`` nearest to ``ego`` (a vehicle
+        or an (x, y) position; None: the first ones in the order given) count as
+        present; dense traffic never raises.
         """
-        present = list(vehicles)
+        present = nearest_vehicles(vehicles, ego, self.num_agents)
         kept = [any(v is s for v in present) for s in self._slots]
         for i, keep in enumerate(kept):
             if not keep and self._slots[i] is not None:
@@ -92,10 +96,7 @@ class HistoryBuffer:
         for v in present:
             if any(v is s for s in self._slots):
                 continue
-            try:
-                free = self._slots.index(None)
-            except ValueError:
-                raise ValueError(f"HistoryBuffer: more than {self.num_agents} agents on the road") from None
+            free = self._slots.index(None)  # there is one: at most num_agents are present
             self._slots[free] = v
             self._mask[free] = False
         self._states = np.roll(self._states, -1, axis=1)
@@ -120,7 +121,7 @@ class HistoryBuffer:
         step = int(getattr(env, "steps", 0))
         if self._sim_step == step:
             return False
-        self.record(agent_vehicles(env))
+        self.record(agent_vehicles(env), ego=env.vehicle)
         self._sim_step = step
         return True
 
@@ -147,6 +148,21 @@ class HistoryBuffer:
         return self._states.copy(), self._mask.copy(), occupied
 
 
+def nearest_vehicles(vehicles: Sequence, ego, count: int) -> list:
+    """At most ``count`` of ``vehicles``: all of them when there are no more, else the
+    ``count`` nearest to ``ego`` (a vehicle or an (x, y) position; None: the first
+    ``count``), in the order given."""
+    present = list(vehicles)
+    if len(present) <= count:
+        return present
+    if ego is None:
+        return present[:count]
+    centre = np.asarray(getattr(ego, "position", ego), dtype=float)[:2]
+    dist = [float(np.hypot(*(np.asarray(v.position, dtype=float)[:2] - centre))) for v in present]
+    keep = set(sorted(range(len(present)), key=dist.__getitem__)[:count])
+    return [v for i, v in enumerate(present) if i in keep]
+
+
 def agent_vehicles(env) -> list:
     """The env's agents in a stable order: ``env.agents`` if it has them, else every
     vehicle on the road but the ego, in road order."""
@@ -167,6 +183,28 @@ def _route_from_here(vehicle) -> list:
         if tuple(idx[:2]) == here[:2]:
             return [here] + route[i + 1:]
     return [here] + route if route else []
+
+
+def _resolve_route(network, route: list) -> list:
+    """``route`` with every lane id left open (None) resolved as highway-env's
+    ``next_lane`` resolves it: the same id where the next road has as many lanes,
+    else the lane nearest the end of the one before. (``position_heading_along_route``
+    would take the current lane's id on every road, out of range where a road has
+    fewer lanes: a two-lane roundabout ring into its one-lane exit.)"""
+    out = [tuple(route[0])]
+    for nxt in route[1:]:
+        if nxt[2] is not None:
+            out.append(tuple(nxt))
+            continue
+        _from, _to, _id = out[-1]
+        lane = network.get_lane(out[-1])
+        try:
+            next_id, _ = network.next_lane_given_next_road(_from, _to, _id, nxt[1], None,
+                                                           lane.position(lane.length, 0.0))
+        except (KeyError, IndexError):
+            next_id = 0
+        out.append((nxt[0], nxt[1], next_id))
+    return out
 
 
 def candidate_lanes(network, vehicle, points: int, spacing: float, left_lane_offset: int = -1):
@@ -193,6 +231,7 @@ def candidate_lanes(network, vehicle, points: int, spacing: float, left_lane_off
         s0, _ = lane.local_coordinates(vehicle.position)
         route = _route_from_here(vehicle) if c == 0 else []
         if len(route) > 1:
+            route = _resolve_route(network, route)
             centre[c] = [network.position_heading_along_route(route, s0 + k * spacing, 0.0, vehicle.lane_index)[0]
                          for k in range(points)]
         else:
@@ -203,7 +242,7 @@ def candidate_lanes(network, vehicle, points: int, spacing: float, left_lane_off
 
 
 def observe(env, history_buffer: HistoryBuffer, *, lane_points: int = 12, lane_spacing: float = 4.0,
-            left_lane_offset: int = -1, record: bool = True) -> dict:
+            left_lane_offset: int = -1, record: bool = True, slots: Optional[Sequence[Optional[int]]] = None) -> dict:
     """The scene-observation arrays of one env (B = 1); see the module docstring.
 
     Args:
@@ -215,6 +254,10 @@ def observe(env, history_buffer: HistoryBuffer, *, lane_points: int = 12, lane_s
             module docstring): -1 highway-env's LANE_LEFT, +1 positive lateral.
         record: record the current states into the buffer first (once per
             simulation step; a repeated call in the same step does not add one).
+        slots: which buffer slots make the observation's agents, in order (N =
+            len(slots); a None entry is a padding agent); default every slot.
+            A buffer that tracks more vehicles than the planner takes uses it
+            to pass on a few of them.
     Returns:
         dict with history, history_mask, agent_mask, ego, lanes (dict with
         centerlines, widths, mask), dt.
@@ -223,11 +266,22 @@ def observe(env, history_buffer: HistoryBuffer, *, lane_points: int = 12, lane_s
     if record:
         history_buffer.record_env(u)
     history, history_mask, agent_mask = history_buffer.arrays()
-    N, P = history_buffer.num_agents, int(lane_points)
+    vehicles = history_buffer.vehicles
+    if slots is not None:
+        pick = [-1 if j is None else int(j) for j in slots]
+        if any(not -1 <= j < history_buffer.num_agents for j in pick):
+            raise ValueError(f"observe: slots must be None or in [0, {history_buffer.num_agents}), got {list(slots)}")
+        real = np.array([j >= 0 for j in pick], dtype=bool)
+        idx = np.array([max(j, 0) for j in pick], dtype=int)
+        history = np.where(real[:, None, None], history[idx], 0.0) if len(idx) else history[:0]
+        history_mask = (history_mask[idx] & real[:, None]) if len(idx) else history_mask[:0]
+        agent_mask = (agent_mask[idx] & real) if len(idx) else agent_mask[:0]
+        vehicles = [vehicles[j] if j >= 0 else None for j in pick]
+    N, P = len(vehicles), int(lane_points)
     centre = np.zeros((N, 3, P, 2))
     widths = np.zeros((N, 3))
     lmask = np.zeros((N, 3), dtype=bool)
-    for i, v in enumerate(history_buffer.vehicles):
+    for i, v in enumerate(vehicles):
         if v is not None:
             centre[i], widths[i], lmask[i] = candidate_lanes(u.road.network, v, P, lane_spacing, left_lane_offset)
     return {

@@ -1,0 +1,152 @@
+"""highway-env's own environments, set up for :class:`~torchprobe.control.ProbingController`.
+
+:func:`stock_config` is the config for 10 Hz continuous control of a stock env:
+``policy_frequency`` 10 and ``simulation_frequency`` 20 (a multiple: with the
+stock 15 Hz, ten steps simulate 0.667 s while ``env.time`` says 1 s), and
+``ContinuousAction``. A user config replaces highway-env's nested dicts whole,
+so the action dict is built here: an env whose own default action already is
+``ContinuousAction`` keeps its settings (``intersection-v1``: ``dynamical: True``
+and steering ±60°; see :mod:`.controller` for what the dynamical bicycle means
+for the action mapping), any other gets ``{"type": "ContinuousAction"}``
+(acceleration ±5 m/s², steering ±45°, kinematic).
+
+``roundabout-v0`` / ``-v1`` and ``merge-v0`` / ``-v1`` cannot run with continuous
+actions as they are: their reward tests ``action in [0, 2]`` (a discrete lane
+change), which raises on an array already inside ``reset()`` (``gymnasium.make``
+itself fails). :class:`ContinuousRewardMixin` gives them a reward that works:
+the same terms, the lane-change term 0 (a continuous action is no discrete lane
+change). The fixed classes are registered as ``torchprobe/roundabout-v0``,
+``torchprobe/roundabout-v1``, ``torchprobe/merge-v0`` and ``torchprobe/merge-v1``;
+:func:`make_stock_env` picks them for the stock ids. The roundabout's also
+carries ``"destination": "nxs"`` in its config: the exit the stock env plans the
+ego's route to (its ``plan_route_to("nxs")`` is skipped for a continuous-action
+ego, which has no route), so the controller drives the same route.
+
+Example:
+    env = make_stock_env("roundabout-v0")          # torchprobe/roundabout-v0, 10 Hz, continuous
+    obs, info = env.reset(seed=0)
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Any, Optional
+
+import gymnasium
+import numpy as np
+from highway_env.envs.merge_env import ConnectedLaneMergeEnv, MergeEnv
+from highway_env.envs.roundabout_env import ConnectedLaneRoundaboutEnv, RoundaboutEnv
+
+#: The stock ids whose reward raises with continuous actions -> the fixed ids registered here.
+FIXED_IDS = {
+    "roundabout-v0": "torchprobe/roundabout-v0",
+    "roundabout-v1": "torchprobe/roundabout-v1",
+    "merge-v0": "torchprobe/merge-v0",
+    "merge-v1": "torchprobe/merge-v1",
+}
+_ENTRIES = {
+    "torchprobe/roundabout-v0": "torchprobe.control.stock:ContinuousRoundaboutEnv",
+    "torchprobe/roundabout-v1": "torchprobe.control.stock:ContinuousConnectedLaneRoundaboutEnv",
+    "torchprobe/merge-v0": "torchprobe.control.stock:ContinuousMergeEnv",
+    "torchprobe/merge-v1": "torchprobe.control.stock:ContinuousConnectedLaneMergeEnv",
+}
+
+#: 10 Hz control, 20 Hz simulation: one env.step = 2 sub-steps of 0.05 s = the planner's dt.
+CONTROL_FREQUENCIES = {"policy_frequency": 10, "simulation_frequency": 20}
+
+
+class ContinuousRewardMixin:
+    """The env's reward terms with a continuous action: the discrete lane-change
+    test (``action in [0, 2]``, ambiguous for an array) sees no lane change."""
+
+    def _rewards(self, action):
+        if not np.isscalar(action):  # an array (or None): not one of the discrete meta-actions
+            action = None
+        return super()._rewards(action)
+
+
+class ContinuousRoundaboutEnv(ContinuousRewardMixin, RoundaboutEnv):
+    """``roundabout-v0`` with a reward that works under continuous actions, and the
+    ego's destination (the stock env's ``"nxs"``) in its config."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config["destination"] = "nxs"
+        return config
+
+
+class ContinuousConnectedLaneRoundaboutEnv(ContinuousRewardMixin, ConnectedLaneRoundaboutEnv):
+    """``roundabout-v1`` (connected-lane neighbours) with the same fixes."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config["destination"] = "nxs"
+        return config
+
+
+class ContinuousMergeEnv(ContinuousRewardMixin, MergeEnv):
+    """``merge-v0`` with a reward that works under continuous actions."""
+
+
+class ContinuousConnectedLaneMergeEnv(ContinuousRewardMixin, ConnectedLaneMergeEnv):
+    """``merge-v1`` with a reward that works under continuous actions."""
+
+
+def register_stock_envs() -> list[str]:
+    """Register the fixed ids not registered yet; returns the ids it added."""
+    added = []
+    for env_id, entry in _ENTRIES.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(id=env_id, entry_point=entry)
+            added.append(env_id)
+    return added
+
+
+def resolve_id(env_id: str) -> str:
+    """The id to make: the fixed one for a stock id whose reward raises, else ``env_id``."""
+    return FIXED_IDS.get(env_id, env_id)
+
+
+def default_action_config(env_id: str) -> dict:
+    """The env class's own default ``"action"`` config (without making the env)."""
+    import highway_env  # noqa: F401 - registers the stock ids
+
+    entry = gymnasium.spec(resolve_id(env_id)).entry_point
+    if callable(entry):
+        cls = entry
+    else:
+        module, name = str(entry).split(":")
+        cls = getattr(importlib.import_module(module), name)
+    return dict(cls.default_config().get("action", {}))
+
+
+def stock_config(env_id: str, dynamical: Optional[bool] = None, **overrides: Any) -> dict:
+    """The config for 10 Hz continuous control of a stock highway-env env.
+
+    Args:
+        env_id: e.g. "highway-v0", "roundabout-v0", "intersection-v1".
+        dynamical: the ego's model: None keeps the env's own (``intersection-v1``:
+            the dynamical bicycle), False the kinematic bicycle, True the dynamical one.
+        overrides: other top-level config keys (``vehicles_count=20``, ``duration=15``);
+            a nested dict given here replaces the default one whole, as in highway-env.
+    """
+    own = default_action_config(env_id)
+    action = own if own.get("type") == "ContinuousAction" else {"type": "ContinuousAction"}
+    if dynamical is not None:
+        action["dynamical"] = bool(dynamical)
+    config: dict = {**CONTROL_FREQUENCIES, "action": action}
+    config.update(overrides)
+    return config
+
+
+def make_stock_env(env_id: str, render_mode: Optional[str] = None, dynamical: Optional[bool] = None,
+                   **overrides: Any) -> gymnasium.Env:
+    """``gymnasium.make`` a stock env with :func:`stock_config` (the fixed class for
+    the roundabouts and merges)."""
+    register_stock_envs()
+    return gymnasium.make(resolve_id(env_id), config=stock_config(env_id, dynamical, **overrides),
+                          render_mode=render_mode)
+
+
+register_stock_envs()
