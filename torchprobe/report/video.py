@@ -4,16 +4,43 @@ Frames are ``(F, H, W, 3)`` uint8 RGB arrays, as recorded by the closed loop
 with ``render=True`` (``EpisodeResult.trajectory["frames"]``, F = S + 1).
 GIFs need Pillow; MP4s need imageio and imageio-ffmpeg (``pip install
 torchprobe[plots] imageio-ffmpeg``). Both are imported only when used.
+
+:func:`ensure_runtime_dir` is called before the first frame is rendered (by
+``torchprobe run`` and ``torchprobe eval``): highway-env renders with pygame,
+whose SDL prints ``error: XDG_RUNTIME_DIR is invalid or not set`` when that
+variable is unset (containers, cron, ssh without a login session).
 """
 from __future__ import annotations
 
 import io
+import os
 from pathlib import Path
 from typing import Optional, Sequence, Union
 
 import numpy as np
 
 PathLike = Union[str, Path]
+
+
+def ensure_runtime_dir() -> str:
+    """Give SDL (pygame, which highway-env renders with) a runtime folder where
+    ``XDG_RUNTIME_DIR`` is unset or not a folder: a private one (mode 0700, made
+    by ``tempfile.mkdtemp``, removed at exit) is put in ``os.environ``. Call it
+    before pygame initialises its display (the first ``env.render()``); it
+    leaves ``SDL_VIDEODRIVER`` alone (``dummy`` renders black frames). Returns
+    the folder in use. Idempotent.
+    """
+    current = os.environ.get("XDG_RUNTIME_DIR")
+    if current and os.path.isdir(current):
+        return current
+    import atexit
+    import shutil
+    import tempfile
+
+    path = tempfile.mkdtemp(prefix="torchprobe-xdg-")  # mode 0700
+    os.environ["XDG_RUNTIME_DIR"] = path
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    return path
 
 
 def check_frames(frames, name: str = "frames") -> np.ndarray:
