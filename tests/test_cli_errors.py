@@ -97,6 +97,18 @@ def test_bench_and_predictor_outputs_under_a_file_fail_before_the_work(capsys, f
         one_line_error(capsys, argv, os.strerror(errno.ENOTDIR), files / "afile")
 
 
+def test_predictor_training_never_writes_the_shipped_checkpoint_by_default(capsys, tmp_path, monkeypatch):
+    from torchprobe.cli import build_parser
+    from torchprobe.predictors.learned import DEFAULT_CHECKPOINT
+
+    args = build_parser().parse_args(["predictors", "train", "--data", "x.npz"])
+    assert args.out == "runs/predictors/learned.pt"
+    monkeypatch.chdir(tmp_path)
+    before = DEFAULT_CHECKPOINT.stat().st_mtime_ns
+    one_line_error(capsys, ["predictors", "train", "--data", tmp_path / "missing.npz"], tmp_path / "missing.npz")
+    assert DEFAULT_CHECKPOINT.stat().st_mtime_ns == before
+
+
 def test_unwritable_run_folder(capsys, files, monkeypatch):
     folder = files / "ro"
     folder.mkdir()
@@ -150,6 +162,31 @@ def test_a_user_error_in_a_worker_is_one_line_too(capsys, tmp_path, monkeypatch)
     line = one_line_error(capsys, ["eval", "--run-dir", tmp_path / "run"] + EVAL, "checkpoint x.pt",
                           "0 of 2 episodes are saved")
     assert "resume" in line
+
+
+# --------------------------------------------------------------------------- plug-ins (--import)
+
+
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_import_of_a_missing_module(capsys, where):
+    argv = ["demo", "--print-config"]
+    argv = ["--import", "no_such_plugin_xyz"] + argv if where == "before" else argv + ["--import", "no_such_plugin_xyz"]
+    line = one_line_error(capsys, argv, "cannot import plug-in 'no_such_plugin_xyz'", "ModuleNotFoundError")
+    assert "print-config" not in line
+
+
+def test_import_of_a_broken_file(capsys, files):
+    (files / "broken_plugin.py").write_text("def f(:\n")
+    one_line_error(capsys, ["--import", files / "broken_plugin.py", "run", "--print-config"],
+                   f"cannot import plug-in '{files / 'broken_plugin.py'}'", "SyntaxError")
+    one_line_error(capsys, ["--import", files / "absent.py", "eval", "--print-config"], "no such file",
+                   files / "absent.py")
+
+
+def test_unknown_predictor_fails_before_the_run(capsys, tmp_path):
+    one_line_error(capsys, ["run", "--set", "loop.predictor=glk_sped", "--out-dir", tmp_path],
+                   "config.loop.predictor: unknown predictor 'glk_sped'", "did you mean 'glk_speed'", "--import")
+    assert not list(tmp_path.iterdir())
 
 
 # --------------------------------------------------------------------------- --debug, and bugs

@@ -25,6 +25,9 @@ How the work runs:
   chunks in flight; running it again on the same folder resumes.
 - Backends: "local" (a spawn ProcessPoolExecutor; ``workers=1`` runs in this
   process, for debugging) or "ray" (:mod:`.ray_backend`).
+- Plug-ins: each chunk carries the modules a worker imports before it runs
+  (:func:`worker_imports`: those of ``torchprobe --import`` and the module of
+  a plug-in predictor), so a predictor registered by a plug-in exists there too.
 - Ctrl-C (SIGINT): no new chunks, the store stays consistent, and
   :class:`EvalInterrupted` (a KeyboardInterrupt) says how to resume.
 
@@ -78,7 +81,9 @@ def strip_timing(row: dict) -> dict:
 class Chunk:
     """Up to ``batch_size`` episodes of one planner, run together in one worker.
 
-    Picklable (sent to worker processes and Ray tasks as is).
+    Picklable (sent to worker processes and Ray tasks as is). ``imports``: plug-in
+    modules (names or .py paths, see :func:`torchprobe.registry.import_plugin`)
+    the worker imports first.
     """
 
     scene: str
@@ -86,6 +91,7 @@ class Chunk:
     loop: LoopConfig
     seeds: tuple[int, ...]
     max_steps: Optional[int]
+    imports: tuple[str, ...] = ()
 
     @property
     def planner(self) -> str:
@@ -97,7 +103,12 @@ class Chunk:
 
 def run_chunk(chunk: Chunk) -> list[dict]:
     """Run a chunk's episodes as one batch and return their ``to_dict()`` rows
-    (in seed order). Uses torch's current thread count: workers set it to 1."""
+    (in seed order), after importing the chunk's plug-in modules. Uses torch's
+    current thread count: workers set it to 1."""
+    if chunk.imports:
+        from ..registry import import_plugins
+
+        import_plugins(chunk.imports)
     from ..runner import run_episodes  # heavy imports only where episodes run
 
     results = run_episodes(chunk.scene, chunk.planner_cfg, seeds=list(chunk.seeds), max_steps=chunk.max_steps,
@@ -121,9 +132,27 @@ def init_worker() -> None:
         torch.set_num_interop_threads(1)
 
 
+def worker_imports(cfg: EvalConfig) -> tuple[str, ...]:
+    """The modules a worker imports before it runs ``cfg``'s episodes: every
+    ``--import`` of this process (:func:`torchprobe.registry.imported_plugins`),
+    and the module that defines ``cfg.loop.predictor`` where that is a plug-in
+    imported another way (not for a class defined in ``__main__``)."""
+    from ..registry import imported_plugins, plugin_spec_of
+
+    specs = list(imported_plugins())
+    predictors = sys.modules.get("torchprobe.predictors")
+    cls = predictors.PREDICTORS.get(cfg.loop.predictor) if predictors is not None else None
+    spec = plugin_spec_of(cls) if cls is not None else None
+    if spec is not None and spec not in specs:
+        specs.append(spec)
+    return tuple(specs)
+
+
 def make_chunks(cfg: EvalConfig, done: set) -> list[Chunk]:
     """The episodes not in ``done`` as chunks of at most ``cfg.batch_size`` seeds of
-    one planner; seed block by seed block, planners in ``cfg.planners`` order."""
+    one planner; seed block by seed block, planners in ``cfg.planners`` order; each
+    carries :func:`worker_imports`."""
+    imports = worker_imports(cfg)
     pending = {p: [s for s in cfg.seeds if (p, cfg.scene, s) not in done] for p in cfg.planners}
     per_planner = {p: [tuple(seeds[i:i + cfg.batch_size]) for i in range(0, len(seeds), cfg.batch_size)]
                    for p, seeds in pending.items()}
@@ -131,7 +160,8 @@ def make_chunks(cfg: EvalConfig, done: set) -> list[Chunk]:
     for k in range(max((len(v) for v in per_planner.values()), default=0)):
         for p in cfg.planners:
             if k < len(per_planner[p]):
-                out.append(Chunk(cfg.scene, cfg.planner_config(p), cfg.loop, per_planner[p][k], cfg.max_steps))
+                out.append(Chunk(cfg.scene, cfg.planner_config(p), cfg.loop, per_planner[p][k], cfg.max_steps,
+                                 imports))
     return out
 
 
@@ -423,16 +453,12 @@ def folder_lock(folder: Path) -> Iterator[None]:
 
 def check_runnable(cfg: EvalConfig) -> None:
     """Fail early, in this process, on a scene or predictor that does not exist
-    (the config loader accepts any name: scenes may be registered later)."""
-    from ..predictors import PREDICTORS
+    (the config loader accepts any name: scenes may be registered later). A
+    predictor not registered is looked up among the entry points of
+    ``torchprobe.predictors`` (:func:`~torchprobe.predictors.find_predictor`)."""
+    from ..run_command import check_predictor
 
-    if cfg.loop.predictor not in PREDICTORS:
-        import difflib
-
-        hint = difflib.get_close_matches(cfg.loop.predictor, sorted(PREDICTORS), n=1)
-        extra = f" (did you mean {hint[0]!r}?)" if hint else ""
-        raise ConfigError(f"config.loop.predictor: unknown predictor {cfg.loop.predictor!r}{extra}; "
-                          f"known: {', '.join(sorted(PREDICTORS))}")
+    check_predictor(cfg.loop.predictor)
     from ..envs.registration import LANE_CHANGE_SCENE_IDS
 
     if cfg.scene in LANE_CHANGE_SCENE_IDS:  # a built-in preset: no need to build one (highway-env import)
@@ -514,9 +540,9 @@ class EvalOutcome:
 
 
 def _write_outputs(cfg: EvalConfig, folder: Path, rows: list[dict], timing: dict, run: int, skipped: int,
-                   total: int):
+                   total: int, progress: bool = False):
     try:
-        return _write_tables(cfg, folder, rows, timing, run, skipped, total)
+        return _write_tables(cfg, folder, rows, timing, run, skipped, total, progress)
     except OSError as e:  # the episodes are stored already: say so
         from ..cli import add_note
 
@@ -526,19 +552,23 @@ def _write_outputs(cfg: EvalConfig, folder: Path, rows: list[dict], timing: dict
 
 
 def _write_tables(cfg: EvalConfig, folder: Path, rows: list[dict], timing: dict, run: int, skipped: int,
-                  total: int):
-    table = build_table(cfg, rows)
-    summary = dict(name=cfg.name, folder=str(folder), scene=cfg.scene, planners=list(cfg.planners),
-                   seeds=[cfg.first_seed, cfg.first_seed + cfg.episodes - 1],
-                   episodes=dict(total=total, stored=len(rows), run_this_session=run, skipped=skipped),
-                   timing=timing, table=table.to_dict() if table is not None else None)
-    if table is not None:
-        _write_atomic(folder / "table.md", table.to_markdown())
-        _write_atomic(folder / "table.csv", table.to_csv())
+                  total: int, progress: bool = False):
+    from ..run_command import Phases
+
+    phases = Phases("torchprobe eval", enabled=progress)
+    with phases("tables"):
+        table = build_table(cfg, rows)
+        summary = dict(name=cfg.name, folder=str(folder), scene=cfg.scene, planners=list(cfg.planners),
+                       seeds=[cfg.first_seed, cfg.first_seed + cfg.episodes - 1],
+                       episodes=dict(total=total, stored=len(rows), run_this_session=run, skipped=skipped),
+                       timing=timing, table=table.to_dict() if table is not None else None)
+        if table is not None:
+            _write_atomic(folder / "table.md", table.to_markdown())
+            _write_atomic(folder / "table.csv", table.to_csv())
     if cfg.dashboard and rows:
         from .report import write_eval_report
 
-        summary["files"] = [str(f) for f in write_eval_report(cfg, folder, rows, table)]
+        summary["files"] = [str(f) for f in write_eval_report(cfg, folder, rows, table, phases=phases)]
         summary["tensorboard"] = f"tensorboard --logdir {folder / 'tensorboard'} --host 127.0.0.1"
     _write_atomic(folder / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     return table
@@ -557,7 +587,9 @@ def run_evaluation(cfg: EvalConfig, out_dir: str | Path | None = None, resume: b
             its config must equal ``cfg`` up to the execution fields. None: a new
             :func:`default_folder` under ``runs_root``.
         resume: False refuses an existing run folder instead of resuming it.
-        progress: a tqdm bar (stderr) over the episodes, with ETA.
+        progress: a tqdm bar (stderr) over the episodes, with ETA, then one
+            line per report phase (tables, sample episodes, dashboard, figures)
+            with its time.
 
     Raises:
         ConfigError: unknown scene or predictor, a folder with another config.
@@ -588,7 +620,7 @@ def run_evaluation(cfg: EvalConfig, out_dir: str | Path | None = None, resume: b
         rows = sorted((r for r in store.load() if episode_key(r) in wanted),
                       key=lambda r: (order[r["planner"]], r["seed"]))
         timing = timing_summary(rows, time.perf_counter() - t0)
-        table = _write_outputs(cfg, folder, rows, timing, run, skipped, total)
+        table = _write_outputs(cfg, folder, rows, timing, run, skipped, total, progress)
     return EvalOutcome(folder=folder, rows=rows, table=table, timing=timing, episodes_run=run,
                        episodes_skipped=skipped)
 

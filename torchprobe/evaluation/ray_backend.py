@@ -9,7 +9,11 @@ process (e.g. by a notebook) is used as is and left running.
 
 Results stream back with ``ray.wait`` and go into the same store as the local
 backend's; the tasks run the same :func:`~torchprobe.evaluation.evaluate.run_chunk`
-with one torch thread, so rows are identical up to the timing fields.
+with one torch thread, so rows are identical up to the timing fields. It
+imports each chunk's plug-in modules (``torchprobe --import``) first: a .py path
+travels as an absolute path, a module name must be importable on the worker (on
+a local Ray the driver's current folder is on its ``sys.path``; on a cluster,
+install the plug-in on every node).
 
 Loopback binding: in Ray 2.x on Linux, ``ray.init(_node_ip_address="127.0.0.1")``
 is not enough: ``resolve_ip_for_localhost`` replaces a loopback address by the

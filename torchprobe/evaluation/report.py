@@ -14,42 +14,59 @@ from ..config import to_dict
 from .config import EvalConfig
 
 
-def sample_episodes(cfg: EvalConfig) -> list:
-    """The first ``cfg.video_episodes`` seeds of each planner, re-run recorded and rendered."""
-    from ..runner import run_episodes
+def sample_episodes(cfg: EvalConfig, progress: bool = False) -> list:
+    """The first ``cfg.video_episodes`` seeds of each planner, re-run recorded and
+    rendered (``progress``: a bar on stderr over their steps)."""
+    from ..run_command import StepProgress, run_batch
 
     seeds = cfg.seeds[: cfg.video_episodes]
-    out = []
-    for p in cfg.planners if seeds else ():
-        out.extend(run_episodes(cfg.scene, cfg.planner_config(p), seeds=seeds, max_steps=cfg.max_steps,
-                                record=True, render=True, loop=cfg.loop))
+    out: list = []
+    if not seeds:
+        return out
+    with StepProgress(len(seeds) * len(cfg.planners), f"eval {cfg.scene} sample episodes",
+                      enabled=progress) as bar:
+        for p in cfg.planners:
+            out.extend(run_batch(cfg.scene, cfg.planner_config(p), list(seeds), cfg.loop, max_steps=cfg.max_steps,
+                                 record=True, render=True, progress=bar))
     return out
 
 
-def write_eval_report(cfg: EvalConfig, folder: Path, rows: list[dict], table) -> list[Path]:
+def write_eval_report(cfg: EvalConfig, folder: Path, rows: list[dict], table, phases=None) -> list[Path]:
     """Dashboard under ``folder/tensorboard``, PNGs under ``folder/figures``; returns
-    the files written (GIFs and PNGs; the event files are listed by TensorBoard)."""
+    the files written (GIFs and PNGs; the event files are listed by TensorBoard).
+    ``phases``: a :class:`torchprobe.run_command.Phases` that reports each phase
+    (sample episodes, dashboard with its videos, figures) on stderr."""
     from ..report.tensorboard import write_dashboard
+    from ..run_command import Phases
     from ..runner.metrics import result_from_dict
 
-    samples = sample_episodes(cfg)
+    phases = phases if phases is not None else Phases("torchprobe eval", enabled=False)
+    n_samples = len(cfg.seeds[: cfg.video_episodes]) * len(cfg.planners)
+    with phases(f"sample episodes ({n_samples} re-run recorded and rendered)", own_output=True):
+        samples = sample_episodes(cfg, progress=phases.enabled)
     sampled = {(r.planner, r.seed) for r in samples}
     # the stored line of a sampled episode is replaced by its recorded twin (same numbers, plus trajectories)
     results = [result_from_dict(d) for d in rows if (d["planner"], d["seed"]) not in sampled] + samples
     records = table.records() if table is not None else None
     configs = {p: to_dict(cfg.planner_config(p)) for p in cfg.planners}
-    dash = write_dashboard(folder / "tensorboard", results, config=configs, table_rows=records)
+    videos = f", {len(samples)} video{'s' * (len(samples) != 1)}" if samples else ""
+    with phases(f"dashboard ({len(results)} episode{'s' * (len(results) != 1)}{videos})"):
+        dash = write_dashboard(folder / "tensorboard", results, config=configs, table_rows=records)
     files: list[Path] = list(dash.gifs) + list(dash.mp4s)
-    from ..report import figures
+    missing = None
+    with phases("figures"):
+        try:
+            from ..report import figures
 
-    try:
-        if records:
-            files.append(figures.save(figures.metric_bars(records), folder / "figures" / "metrics.png"))
-        for r in samples:
-            stem = f"{r.planner}_seed{r.seed}"
-            files.append(figures.save(figures.trajectory_plot(r), folder / "figures" / f"trajectory_{stem}.png"))
-            files.append(figures.save(figures.risk_figure(r), folder / "figures" / f"risk_{stem}.png"))
-            files.append(figures.save(figures.phi2_figure(r), folder / "figures" / f"phi2_{stem}.png"))
-    except ImportError as e:  # the plots extra is missing: the dashboard's scalars are still there
-        print(f"torchprobe eval: no figures ({e})")
+            if records:
+                files.append(figures.save(figures.metric_bars(records), folder / "figures" / "metrics.png"))
+            for r in samples:
+                stem = f"{r.planner}_seed{r.seed}"
+                files.append(figures.save(figures.trajectory_plot(r), folder / "figures" / f"trajectory_{stem}.png"))
+                files.append(figures.save(figures.risk_figure(r), folder / "figures" / f"risk_{stem}.png"))
+                files.append(figures.save(figures.phi2_figure(r), folder / "figures" / f"phi2_{stem}.png"))
+        except ImportError as e:  # the plots extra is missing: the dashboard's scalars are still there
+            missing = e
+    if missing is not None:
+        print(f"torchprobe eval: no figures ({missing})")
     return files
