@@ -220,7 +220,5 @@ def test_command_line_parsers_import_nothing_heavy():
     assert _help_imports(stub) == []
 
 
-@pytest.mark.xfail(strict=True, reason="torchprobe/__init__.py imports torch eagerly; once it imports lazily "
-                                       "(PEP 562), remove this mark")
 def test_help_does_not_import_torch():
     assert "torch" not in _help_imports("")

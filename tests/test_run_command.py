@@ -32,9 +32,9 @@ def test_run_writes_results_config_and_report(tmp_path, capsys):
     assert "results.jsonl" in out and "tensorboard --logdir" in out
     summary = (folder / "summary.md").read_text()
     assert "Success" in summary and "Time to merge" in summary and "Time to cross" not in summary
-    gifs = list((folder / "tensorboard").rglob("*.gif"))
-    assert len(gifs) == 1  # video_episodes = 1: the first seed only
-    assert Image.open(gifs[0]).n_frames == 4
+    gifs = sorted((folder / "tensorboard").rglob("*.gif"))
+    assert [g.name for g in gifs] == ["A.1_seed0.gif", "A.1_seed0_annotated.gif"]  # video_episodes = 1: first seed
+    assert Image.open(gifs[0]).n_frames == Image.open(gifs[1]).n_frames == 4
     assert list((folder / "tensorboard").rglob("events.out.tfevents.*"))
     assert {p.name for p in (folder / "figures").iterdir()} == {"trajectory.png", "risk.png", "phi2.png"}
 

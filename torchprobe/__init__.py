@@ -2,35 +2,51 @@
 
 Shape letters: B scenes, N agents, K modes, T steps, M particles, D behaviour
 dims, S = 4 ego state, U = 2 controls. See README "Shapes".
-"""
-from .barrier import barrier_cost, barrier_terms, mahalanobis, precision_2x2
-from .behaviour import boltzmann_log_likelihood, distance_feature, reward_features, saturate
-from .belief import (effective_sample_size, init_belief, observation_log_likelihood, posterior_mean_cov, rejuvenate,
-                     reweight, systematic_resample)
-from .config import (BarrierConfig, BehaviourConfig, BeliefConfig, ConfigError, InfoConfig, ObjectiveConfig,
-                     RiskConfig, UtilityConfig, load_config)
-from .costs import COST_TERMS, CostTerm, register_cost_term
-from .dynamics import rollout
-from .information import agent_info, expected_info_gain, info_gain, risk_cutoff_mask
-from .objective import Objective, ObjectiveValue
-from .observation import AgentLanes, SceneObservation
-from .risk import ego_covariance, mode_risk
-from .scene import PreparedScene, prepare_scene
-from .tracking import utility_cost
-from .types import AgentReference, EgoState, GaussianMixture, ParticleBelief, Plan
-from .wasserstein import bures_sq, wasserstein2
 
-from .predictors import PREDICTORS, Predictor, make_predictor, register_predictor
+The names below are imported on first use (PEP 562), so that ``import
+torchprobe.cli`` (the ``torchprobe`` command, ``--help``) does not import torch.
+"""
+import importlib as _importlib
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "AgentLanes", "AgentReference", "BarrierConfig", "BehaviourConfig", "BeliefConfig", "COST_TERMS", "ConfigError", "CostTerm",
-    "EgoState", "GaussianMixture", "InfoConfig", "Objective", "ObjectiveConfig", "ObjectiveValue", "PREDICTORS", "ParticleBelief",
-    "Plan", "Predictor", "PreparedScene", "RiskConfig", "SceneObservation", "UtilityConfig", "agent_info", "barrier_cost", "barrier_terms",
-    "boltzmann_log_likelihood", "bures_sq", "distance_feature", "effective_sample_size", "ego_covariance",
-    "expected_info_gain", "info_gain", "init_belief", "load_config", "mahalanobis", "make_predictor", "mode_risk",
-    "observation_log_likelihood", "posterior_mean_cov", "precision_2x2", "prepare_scene", "register_cost_term", "register_predictor",
-    "reward_features", "rejuvenate", "reweight", "risk_cutoff_mask", "rollout", "saturate", "systematic_resample",
-    "utility_cost", "wasserstein2",
-]
+#: public name -> the submodule that defines it
+_EXPORTS = {
+    **dict.fromkeys(["barrier_cost", "barrier_terms", "mahalanobis", "precision_2x2"], ".barrier"),
+    **dict.fromkeys(["boltzmann_log_likelihood", "distance_feature", "reward_features", "saturate"], ".behaviour"),
+    **dict.fromkeys(["effective_sample_size", "init_belief", "observation_log_likelihood", "posterior_mean_cov",
+                     "rejuvenate", "reweight", "systematic_resample"], ".belief"),
+    **dict.fromkeys(["BarrierConfig", "BehaviourConfig", "BeliefConfig", "ConfigError", "InfoConfig",
+                     "ObjectiveConfig", "RiskConfig", "UtilityConfig", "load_config"], ".config"),
+    **dict.fromkeys(["COST_TERMS", "CostTerm", "register_cost_term"], ".costs"),
+    "rollout": ".dynamics",
+    **dict.fromkeys(["agent_info", "expected_info_gain", "info_gain", "risk_cutoff_mask"], ".information"),
+    **dict.fromkeys(["Objective", "ObjectiveValue"], ".objective"),
+    **dict.fromkeys(["AgentLanes", "SceneObservation"], ".observation"),
+    **dict.fromkeys(["ego_covariance", "mode_risk"], ".risk"),
+    **dict.fromkeys(["PreparedScene", "prepare_scene"], ".scene"),
+    "utility_cost": ".tracking",
+    **dict.fromkeys(["AgentReference", "EgoState", "GaussianMixture", "ParticleBelief", "Plan"], ".types"),
+    **dict.fromkeys(["bures_sq", "wasserstein2"], ".wasserstein"),
+    **dict.fromkeys(["PREDICTORS", "Predictor", "make_predictor", "register_predictor"], ".predictors"),
+}
+
+__all__ = sorted(_EXPORTS, key=str.lower)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        try:  # a submodule, e.g. torchprobe.predictors after a bare `import torchprobe`
+            return _importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as e:
+            if e.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    value = getattr(_importlib.import_module(module, __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

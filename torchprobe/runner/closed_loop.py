@@ -217,6 +217,10 @@ class ClosedLoop:
         if len(scenes) != len(seeds):
             raise ValueError(f"seeds: expected {len(scenes)} (one per scene), got {len(seeds)}")
         self.max_steps = max_steps
+        if self.render:
+            from ..report.video import ensure_runtime_dir
+
+            ensure_runtime_dir()  # SDL's XDG_RUNTIME_DIR warning otherwise
         envs = [make_env(sc, render_mode="rgb_array" if self.render else None, **self.env_overrides)
                 for sc in scenes]
         counts = [e.unwrapped.scene.num_agents for e in envs]
