@@ -172,8 +172,8 @@ def test_next_belief_update_uses_the_predictors_probabilities(monkeypatch):
                                     settle_time=None), record=False)
     loop.reset([0], max_steps=2)
     loop.step()
-    assert torch.equal(loop._prev_pred.probs, seen["predictor_probs"])
-    assert not torch.allclose(loop._prev_pred.probs, torch.full_like(loop._prev_pred.probs, 1 / 3))
+    assert torch.equal(loop.rows.prev_pred.probs, seen["predictor_probs"])
+    assert not torch.allclose(loop.rows.prev_pred.probs, torch.full_like(loop.rows.prev_pred.probs, 1 / 3))
     for ep in loop.episodes:
         ep.env.close()
 
@@ -201,6 +201,6 @@ def test_closed_loop_belief_sees_its_own_observation_model(monkeypatch, observat
     for _ in range(3):
         loop.step()
     assert got and all(k == K and k_ll == K for k, k_ll in got)
-    assert loop._prev_pred.probs.shape[-1] == 3  # the planner's prediction is unchanged
+    assert loop.rows.prev_pred.probs.shape[-1] == 3  # the planner's prediction is unchanged
     for ep in loop.episodes:
         ep.env.close()

@@ -134,6 +134,42 @@ class _Episode:
 _RECORDED = ("risk", "probs", "pred_means", "pred_covs", "plan", "particles", "log_weights", "frames")
 
 
+@dataclass
+class RowState:
+    """What the loop carries from one control step to the next, one row per running
+    episode (B rows); ``take(keep)`` keeps the rows of the episodes still running.
+
+    Fields:
+        index: the rows' indices into ``ClosedLoop.episodes``.
+        pred_state / obs_state: the predictor's / the belief's observer's state.
+        belief: ParticleBelief (B, N, M, D) after the last update.
+        prev_pred: the planner's prediction of the last step (its mode likelihoods
+            score this step's observation).
+        prev_obs_pred: the observer's prediction of the last step (None without one).
+        prev_agents: AgentReference of the last step; prev_path (B, T, 2) the last plan.
+        warm: (B, T, 2) the last plan's controls shifted one step (the warm start).
+        routes: (B, P, 2) the egos' routes (intersection scenes), else None.
+        chosen: (B,) the candidate reference committed to (-1: none yet).
+    """
+
+    index: list
+    pred_state: Any
+    obs_state: Any
+    belief: Any
+    routes: Optional[Tensor] = None
+    prev_pred: Any = None
+    prev_obs_pred: Any = None
+    prev_agents: Any = None
+    prev_path: Optional[Tensor] = None
+    warm: Optional[Tensor] = None
+    chosen: Optional[Tensor] = None
+
+    def take(self, keep: list[int]) -> "RowState":
+        idx = torch.tensor(keep, dtype=torch.long)
+        kw = {f.name: take_rows(getattr(self, f.name), idx) for f in dataclasses.fields(self) if f.name != "index"}
+        return RowState(index=[self.index[i] for i in keep], **kw)
+
+
 class ClosedLoop:
     """B episodes in lock-step with one batched planner call per control step.
 
@@ -260,13 +296,12 @@ class ClosedLoop:
         kinds = {ep.route is not None for ep in self.episodes}
         if len(kinds) > 1:
             raise ValueError(f"scenes: lane-change and intersection scenes cannot share a batch, got {scenes}")
-        self._routes = None
+        routes = None
         if kinds == {True}:  # pad the routes to one length by repeating their last point
             P = max(len(ep.route) for ep in self.episodes)
-            self._routes = torch.tensor(np.stack([np.concatenate([ep.route, np.repeat(ep.route[-1:], P - len(ep.route), 0)])
-                                                  for ep in self.episodes]), dtype=self.dtype, device=self.device)
+            routes = torch.tensor(np.stack([np.concatenate([ep.route, np.repeat(ep.route[-1:], P - len(ep.route), 0)])
+                                            for ep in self.episodes]), dtype=self.dtype, device=self.device)
         B = len(self.episodes)
-        self._rows = list(range(B))
         self._t = 0
         self._planner_ms: list[float] = []
         self._timing = dict(sim_s=0.0, observe_s=0.0, predict_s=0.0, belief_s=0.0, plan_s=0.0)
@@ -274,12 +309,11 @@ class ClosedLoop:
         self._t0 = time.perf_counter()
         self._wall = 0.0
         self._num_agents = N
-        self._pred_state = self.predictor.init_state(B, N, self.device, self.dtype)
-        self._obs_state = None if self.observer is None else self.observer.init_state(B, N, self.device, self.dtype)
-        self._prev_obs_pred = None  # the observer's previous prediction (None: the planner's is used)
-        self._belief = initial_belief(self.belief_cfg, N, [e.generator for e in self.episodes], self.dtype,
-                                      self.device)
-        self._prev_pred = self._prev_agents = self._prev_path = self._warm = self._chosen = None
+        self.rows = RowState(
+            index=list(range(B)), routes=routes,
+            pred_state=self.predictor.init_state(B, N, self.device, self.dtype),
+            obs_state=None if self.observer is None else self.observer.init_state(B, N, self.device, self.dtype),
+            belief=initial_belief(self.belief_cfg, N, [e.generator for e in self.episodes], self.dtype, self.device))
 
     @staticmethod
     def _record_info(ep: _Episode, info: dict, N: int) -> None:
@@ -298,68 +332,82 @@ class ClosedLoop:
     @property
     def active(self) -> list[int]:
         """Indices (into ``episodes``) of the episodes still in the batch."""
-        return list(self._rows)
-
-    def _drop(self, keep: list[int]) -> None:
-        idx = torch.tensor(keep, dtype=torch.long)
-        self._rows = [self._rows[i] for i in keep]
-        self._pred_state = take_rows(self._pred_state, idx)
-        self._obs_state = take_rows(self._obs_state, idx)
-        self._prev_obs_pred = take_rows(self._prev_obs_pred, idx)
-        self._belief = take_rows(self._belief, idx)
-        self._prev_pred = take_rows(self._prev_pred, idx)
-        self._prev_agents = take_rows(self._prev_agents, idx)
-        self._prev_path = take_rows(self._prev_path, idx)
-        self._warm = take_rows(self._warm, idx)
-        self._routes = take_rows(self._routes, idx)
-        self._chosen = take_rows(self._chosen, idx)
+        return list(self.rows.index)
 
     def step(self) -> bool:
-        """One control step for every running episode; False once all have ended."""
-        if not self._rows:
-            return False
-        eps = [self.episodes[e] for e in self._rows]
-        tick = time.perf_counter()
-        obs = to_observation(stack_observations([observe(ep.env.unwrapped, ep.history) for ep in eps]),
-                             self.dtype, self.device)
-        tick = self._lap("observe_s", tick)
-        # predict first (every row, ended ones too): a predictor's output may carry the
-        # likelihood of this observation under its previous modes, for the belief
-        out = self.predictor(obs, self._pred_state)
-        seen_by = out if self.observer is None else self.observer(obs, self._obs_state)
-        tick = self._lap("predict_s", tick)
-        if self._prev_pred is not None:
-            observed = obs.current[..., :2]
-            seen = obs.agent_mask & obs.history_mask[:, :, -1]
-            path = executed_ego_path(self._prev_path, obs.ego[:, :2])
-            before = self._prev_pred if self.observer is None else self._prev_obs_pred
-            self._belief, _ = update_belief(self._belief, before, self._prev_agents, path, observed, seen,
-                                            self.belief_cfg, self.objective, [ep.generator for ep in eps],
-                                            seen_by.mode_log_likelihood, seen_by.mode_log_likelihood_mask,
-                                            vehicle_length=eps[0].vehicle_length)
-        mean, _ = posterior_mean_cov(self._belief)
-        for i, ep in enumerate(eps):
-            ep.phi.append(mean[i].detach().cpu().double().numpy())
-            if self.record:
-                ep.extra["particles"].append(self._belief.particles[i].detach().cpu().numpy())
-                ep.extra["log_weights"].append(self._belief.log_weights[i].detach().cpu().numpy())
-        tick = self._lap("belief_s", tick)
+        """One control step for every running episode; False once all have ended.
 
-        self._pred_state = out.state
+        Stages: observe and predict, update the belief, drop the episodes that
+        ended, build the references and plan, apply the first control.
+        """
+        if not self.rows.index:
+            return False
+        eps = [self.episodes[e] for e in self.rows.index]
+        obs, out, seen_by = self._observe_and_predict(eps)
+        self._update_belief(eps, obs, seen_by)
+        rows = self.rows
+        rows.pred_state = out.state
         if self.observer is not None:
-            self._obs_state, self._prev_obs_pred = seen_by.state, seen_by.mixture
-        mixture = out.mixture
+            rows.obs_state, rows.prev_obs_pred = seen_by.state, seen_by.mixture
         keep = [i for i, ep in enumerate(eps) if not ep.done]
+        mixture = out.mixture
         if len(keep) < len(eps):
             idx = torch.tensor(keep, dtype=torch.long)
-            self._drop(keep)
+            self.rows = self.rows.take(keep)
             obs, mixture = take_rows(obs, idx), take_rows(mixture, idx)
             eps = [eps[i] for i in keep]
         if not eps:
             self._wall = time.perf_counter() - self._t0
             return False
+        tick = time.perf_counter()
+        plan, probing = self._plan(eps, obs, mixture)
+        self._planner_ms.append(1000.0 * (time.perf_counter() - tick))
+        self._lap("plan_s", tick)
+        self._apply(eps, obs, plan, probing)
+        self._t += 1
+        return True
 
-        oc = self.objective
+    def _observe_and_predict(self, eps: list):
+        """Observe every running env, then predict (every row, ended ones too: a
+        predictor's output may carry the likelihood of this observation under its
+        previous modes, for the belief). Returns obs, the planner's prediction and
+        the belief observer's (the same one without an observer)."""
+        tick = time.perf_counter()
+        obs = to_observation(stack_observations([observe(ep.env.unwrapped, ep.history) for ep in eps]),
+                             self.dtype, self.device)
+        tick = self._lap("observe_s", tick)
+        out = self.predictor(obs, self.rows.pred_state)
+        seen_by = out if self.observer is None else self.observer(obs, self.rows.obs_state)
+        self._lap("predict_s", tick)
+        return obs, out, seen_by
+
+    def _update_belief(self, eps: list, obs, seen_by) -> None:
+        """Bayes-update the belief with what each driver did since the last step
+        (under the last step's prediction), and record φ̂."""
+        tick = time.perf_counter()
+        rows = self.rows
+        if rows.prev_pred is not None:
+            observed = obs.current[..., :2]
+            seen = obs.agent_mask & obs.history_mask[:, :, -1]
+            path = executed_ego_path(rows.prev_path, obs.ego[:, :2])
+            before = rows.prev_pred if self.observer is None else rows.prev_obs_pred
+            rows.belief, _ = update_belief(rows.belief, before, rows.prev_agents, path, observed, seen,
+                                           self.belief_cfg, self.objective, [ep.generator for ep in eps],
+                                           seen_by.mode_log_likelihood, seen_by.mode_log_likelihood_mask,
+                                           vehicle_length=eps[0].vehicle_length)
+        mean, _ = posterior_mean_cov(rows.belief, validate=False)
+        for i, ep in enumerate(eps):
+            ep.phi.append(mean[i].detach().cpu().double().numpy())
+            if self.record:
+                ep.extra["particles"].append(rows.belief.particles[i].detach().cpu().numpy())
+                ep.extra["log_weights"].append(rows.belief.log_weights[i].detach().cpu().numpy())
+        self._lap("belief_s", tick)
+
+    def _plan(self, eps: list, obs, mixture):
+        """The references (gap candidates or route speeds), the mode probabilities
+        the planner weighs, the candidates' selection costs, and the batched plan.
+        Returns (plan inputs and result as a dict, probing (B,) bool)."""
+        rows, oc = self.rows, self.objective
         T, dt = oc.horizon, oc.dt
         kw = dict(dtype=self.dtype, device=self.device)
         v_bar = torch.tensor([ep.v_bar for ep in eps], **kw)
@@ -374,29 +422,34 @@ class ClosedLoop:
         # is (runner/reference.py), switching is free
         probing = torch.tensor([ep.steps * dt < rc.commit_time for ep in eps], device=self.device)
         valid = None  # (B, C) which gap candidates are real (lane-change scenes)
-        if self._routes is not None:
-            reference = route_reference(obs.ego, self._routes, T, dt, speed, rc.route_speeds, rc.route_accel)
+        if rows.routes is not None:
+            reference = route_reference(obs.ego, rows.routes, T, dt, speed, rc.route_speeds, rc.route_accel)
         else:
             reference, valid = build_reference(obs.ego, current, obs.agent_mask, T, dt, lane_y, speed, rc,
                                                origin_y if rc.hold == "origin" else None, probing=probing)
-        ego = EgoState(obs.ego)
-
         predicted = mixture  # the next step's belief update weighs the predictor's own p_k
         if self._belief_probs:
             mixture = dataclasses.replace(mixture, probs=belief_mode_probs(
-                self._belief, mixture, agents_ref, self._intended_path(obs.ego, T, dt), oc))
+                rows.belief, mixture, agents_ref, self._intended_path(obs.ego, T, dt), oc))
         cand_cost = None
         if reference.dim() == 4 and (rc.progress_weight > 0 or rc.switch_cost > 0):
-            cand_cost = candidate_costs(reference, speed * (T * dt), self._chosen, rc, switching=~probing)
+            cand_cost = candidate_costs(reference, speed * (T * dt), rows.chosen, rc, switching=~probing)
         if valid is not None:
             shut = unused_candidate_costs(valid).to(**kw)
             cand_cost = shut if cand_cost is None else cand_cost + shut
         extra = {} if cand_cost is None else {"candidate_cost": cand_cost}
-        result: PlanResult = self.planner.plan(ego, reference, mixture, self._belief, agents_ref,
-                                               warm_start=self._warm, **extra)
-        self._planner_ms.append(1000.0 * (time.perf_counter() - tick))
-        tick = self._lap("plan_s", tick)
+        result: PlanResult = self.planner.plan(EgoState(obs.ego), reference, mixture, rows.belief, agents_ref,
+                                               warm_start=rows.warm, **extra)
+        return dict(result=result, mixture=mixture, predicted=predicted, agents=agents_ref), probing
 
+    def _apply(self, eps: list, obs, plan: dict, probing: Tensor) -> None:
+        """Send each episode the first control of its plan (never NaN: braking
+        within the bounds instead, reported as a fallback), step the envs, record
+        the step, and carry the warm start, the commitment and this step's
+        prediction to the next step."""
+        tick = time.perf_counter()
+        result, mixture = plan["result"], plan["mixture"]
+        T, dt = self.objective.horizon, self.objective.dt
         controls, states = result.controls.detach(), result.states.detach()
         fell_back = result.diagnostics.fell_back.detach().cpu().numpy().astype(bool).copy()
         si = result.diagnostics.safety_intervened  # None: a planner without the safety layer
@@ -415,9 +468,8 @@ class ClosedLoop:
         violation = result.diagnostics.constraint_violation.detach().cpu().double().numpy()
         u0 = controls[:, 0].detach().cpu().double().numpy()
         if self.record:
-            mix = mixture
-            rec = dict(risk=result.diagnostics.risk.detach().amax(-1), probs=mix.probs.detach(),
-                       pred_means=mix.means.detach(), pred_covs=mix.covs.detach(), plan=states)
+            rec = dict(risk=result.diagnostics.risk.detach().amax(-1), probs=mixture.probs.detach(),
+                       pred_means=mixture.means.detach(), pred_covs=mixture.covs.detach(), plan=states)
             rec = {k: v.cpu().numpy() for k, v in rec.items()}
             for i, ep in enumerate(eps):
                 for k, v in rec.items():
@@ -453,25 +505,24 @@ class ClosedLoop:
                 ep.extra["frames"].append(np.asarray(ep.env.render(), dtype=np.uint8))
         self._lap("sim_s", tick)
 
-        self._warm = shift_controls(controls)
+        rows = self.rows
+        rows.warm = shift_controls(controls)
         # a choice among the coinciding probing candidates commits to nothing: -1
         # (none), so the first committed step is free to pick any gap
-        self._chosen = torch.where(probing.to(chosen_t.device), torch.full_like(chosen_t, -1), chosen_t)
-        self._prev_pred = predicted
-        self._prev_agents = agents_ref
-        self._prev_path = states[:, 1:, :2]
-        self._t += 1
-        return True
+        rows.chosen = torch.where(probing.to(chosen_t.device), torch.full_like(chosen_t, -1), chosen_t)
+        rows.prev_pred = plan["predicted"]
+        rows.prev_agents = plan["agents"]
+        rows.prev_path = states[:, 1:, :2]
 
     def _intended_path(self, ego: Tensor, horizon: int, dt: float) -> Tensor:
         """(B, T, 2) where the ego means to be at t = 1..T from now: the previous plan
         shifted by one step (translated to the ego's position; its last step
         extrapolated), or constant velocity at the first step."""
-        if self._prev_path is None:
+        if self.rows.prev_path is None:
             t = torch.arange(1, horizon + 1, dtype=ego.dtype, device=ego.device) * dt
             head = torch.stack([torch.cos(ego[:, 2]), torch.sin(ego[:, 2])], -1)
             return ego[:, None, :2] + (ego[:, 3, None] * t)[..., None] * head[:, None]
-        path = executed_ego_path(self._prev_path, ego[:, :2])
+        path = executed_ego_path(self.rows.prev_path, ego[:, :2])
         return torch.cat([path[:, 1:], 2 * path[:, -1:] - path[:, -2:-1]], dim=1)
 
     def _lap(self, key: str, since: float) -> float:
