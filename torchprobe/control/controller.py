@@ -33,8 +33,11 @@ neutral-steer car, ψ̇ = v δ / L, as the kinematic model for small δ), but th
 yaw rate follows a steering change with a lag of a few tenths of a second, the
 velocity slips sideways off the heading, and below 1 m/s its lateral dynamics are
 damped to standstill (it does not turn). The planner's model knows none of
-that; measured on intersection-v1 (tests/control): within 10 steps of a new
-constant (a, ω) the yaw rate is within a few per cent of ω.
+that. Measured on intersection-v1 (tests/control), holding a constant command
+from straight driving: at 8 m/s the yaw rate reaches 85 % of ω after one step
+and ω within 0.5 % after five; at 3 m/s 53-86 % after one step, and it settles
+up to 4.5 % above ω (0.418 for 0.4 rad/s; ω from 0.1 to 0.4). The planner sees the resulting heading and
+course each step and replans from them.
 """
 from __future__ import annotations
 
@@ -414,16 +417,16 @@ class ProbingController:
         present = [i for i, v in enumerate(tracked) if v is not None and id(v) in on_road]
         present.sort(key=lambda i: float(np.hypot(*(np.asarray(tracked[i].position, float) - ego_xy))))
         chosen = [tracked[i] for i in present[: c.num_agents]]
-        prev_slots = self._slots
-        self._slots, changed_list = assign_slots(prev_slots, chosen)
+        slots, changed_list = assign_slots(self._slots, chosen)
         changed = torch.tensor(changed_list, dtype=torch.bool, device=self.device)
         index = {id(v): i for i, v in enumerate(tracked) if v is not None}
-        arrays = observe(u, self.buffer, record=False, slots=[None if v is None else index[id(v)] for v in self._slots])
+        arrays = observe(u, self.buffer, record=False, slots=[None if v is None else index[id(v)] for v in slots])
         ego_np = ego_state(u.vehicle)
         arrays["ego"] = ego_np[None]
         obs = to_observation(arrays, **kw)
         if bool(changed.any()):
-            self._new_agents(changed_list, prev_slots, tracked)
+            self._new_agents(changed_list, self._slots, slots, tracked)
+        self._slots = slots  # only now: an exception before leaves slots and belief rows matching
         tick = self._lap(timing, "observe", tick)
 
         out = self.predictor(obs, self._pred_state)
@@ -500,7 +503,7 @@ class ProbingController:
 
     # ------------------------------------------------------------------ helpers
 
-    def _new_agents(self, changed: list[bool], prev: list, tracked: list) -> None:
+    def _new_agents(self, changed: list[bool], prev: list, slots: list, tracked: list) -> None:
         """Slots that changed vehicle: stash the belief of the vehicle that left (while
         it is still on the road), restore or draw the newcomer's, and give it a
         fresh predictor state."""
@@ -510,7 +513,7 @@ class ProbingController:
         for i, ch in enumerate(changed):
             if not ch:
                 continue
-            old, new = prev[i], self._slots[i]
+            old, new = prev[i], slots[i]
             if old is not None and id(old) in on_road:
                 self._stash[id(old)] = (old, particles[0, i].clone(), log_w[0, i].clone())
             kept = self._stash.pop(id(new), None) if new is not None else None

@@ -110,8 +110,6 @@ def resolve_id(env_id: str) -> str:
 
 def default_action_config(env_id: str) -> dict:
     """The env class's own default ``"action"`` config (without making the env)."""
-    import highway_env  # noqa: F401 - registers the stock ids
-
     entry = gymnasium.spec(resolve_id(env_id)).entry_point
     if callable(entry):
         cls = entry
