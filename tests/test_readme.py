@@ -1,6 +1,5 @@
 """The README's and the docs pages' Python examples run as printed (so they cannot rot),
 and the README's quick start is the two commands that set up, run and test."""
-import importlib
 import re
 from pathlib import Path
 
@@ -32,17 +31,8 @@ def test_quick_start_is_the_two_scripts():
         assert (ROOT / script).is_file()
 
 
-def _controller_missing() -> bool:
-    try:
-        return not hasattr(importlib.import_module("torchprobe.control"), "ProbingController")
-    except ImportError:
-        return True
-
-
 @pytest.mark.parametrize("page, index, code", BLOCKS, ids=[f"{p}-{i}" for p, i, _ in BLOCKS])
 def test_example_runs(page, index, code):
-    if "torchprobe.control import ProbingController" in code and _controller_missing():
-        pytest.skip("torchprobe.control.ProbingController is not added yet (README: Your own environment)")
     code = code.replace("batch_size=64", "batch_size=2")  # same code, smaller batch
     namespace: dict = {}
     exec(compile(code, f"{page} python block {index}", "exec"), namespace)
