@@ -50,3 +50,12 @@ def test_print_config_resolves_presets(capsys):
     assert main(["run", "--config", "configs/scene_A3.yaml", "--print-config"]) == 0
     cfg = yaml.safe_load(capsys.readouterr().out)
     assert cfg["scene"] == "A.3" and cfg["planner"]["name"] == "probing"
+
+
+def test_summary_numbers_vehicles_from_one():
+    from torchprobe.run_command import format_summary
+
+    row = dict(seed=0, success=True, collision=False, time_to_merge=7.0, merged_ahead_of=1, merged_behind=-1,
+               phi_mean=[[[0.3, 0.4, 0.2], [0.3, 0.9, 0.2]]], min_distance=5.0, fallbacks=0, planner_ms=80.0)
+    line = format_summary([row]).splitlines()[-1]
+    assert "| vehicle 2 | - |" in line  # agent index 1 is vehicle 2, as in the figures and the dashboard

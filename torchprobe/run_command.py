@@ -338,17 +338,23 @@ def write_report(folder: Path, cfg: RunConfig, results: list, progress: bool = F
     return {"summary": text, "files": files, "tensorboard": command}
 
 
+def _vehicle(index) -> str:
+    """A result's 0-based agent index as the vehicle number the figures and the
+    dashboard show (from 1); '-' for none (-1 or missing)."""
+    return "-" if index is None or int(index) < 0 else f"vehicle {int(index) + 1}"
+
+
 def format_summary(rows: list[dict]) -> str:
     head = ("| seed | success | collision | time to merge / cross [s] | merged ahead of | merged behind | "
-            "final φ₂ per agent | min distance [m] | fallbacks | planner ms/step |")
+            "final φ₂ per vehicle | min distance [m] | fallbacks | planner ms/step |")
     lines = [head, "|---:|---|---|---:|---:|---:|---|---:|---:|---:|"]
     for d in rows:
         ttm = d.get("time_to_cross") if d.get("time_to_cross") is not None else d.get("time_to_merge")
         phi = d.get("phi_mean") or []
         phi2 = ", ".join(f"{p[1]:.2f}" for p in phi[-1]) if phi else "-"
         lines.append(f"| {d['seed']} | {d['success']} | {d['collision']} | "
-                     f"{'-' if ttm is None else f'{ttm:.1f}'} | {d.get('merged_ahead_of')} | "
-                     f"{d.get('merged_behind')} | {phi2} | {d['min_distance']:.2f} | {d['fallbacks']} | "
+                     f"{'-' if ttm is None else f'{ttm:.1f}'} | {_vehicle(d.get('merged_ahead_of'))} | "
+                     f"{_vehicle(d.get('merged_behind'))} | {phi2} | {d['min_distance']:.2f} | {d['fallbacks']} | "
                      f"{d['planner_ms']:.0f} |")
     return "\n".join(lines)
 
