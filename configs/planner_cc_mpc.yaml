@@ -1,2 +1,2 @@
-# The cc_mpc planner with torchprobe's tuned defaults (see README).
+# The cc_mpc planner with torchprobe's tuned defaults (see docs/planners.md).
 name: cc_mpc

@@ -1,2 +1,2 @@
-# The no_probing planner with torchprobe's tuned defaults (see README).
+# The no_probing planner with torchprobe's tuned defaults (see docs/planners.md).
 name: no_probing

@@ -1,2 +1,2 @@
-# The probing planner with torchprobe's tuned defaults (see README).
+# The probing planner with torchprobe's tuned defaults (see docs/planners.md).
 name: probing

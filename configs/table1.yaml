@@ -1,6 +1,6 @@
 # Paper Table I, as printed (the `probing` planner). Known to be mis-scaled for
 # this implementation: beta = 0.02 gives a nearly flat barrier and tau = 5 on the
-# raw risk scale never fires (r <= 2 p_k <= 2). See README "Defaults vs Table I".
+# raw risk scale never fires (r <= 2 p_k <= 2). See docs/design.md, "Defaults vs Table I".
 name: probing
 objective:
   alpha1: 0.9

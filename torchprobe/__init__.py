@@ -1,7 +1,7 @@
 """torchprobe: batched motion planning under multimodal predictions with active probing.
 
 Shape letters: B scenes, N agents, K modes, T steps, M particles, D behaviour
-dims, S = 4 ego state, U = 2 controls. See README "Shapes".
+dims, S = 4 ego state, U = 2 controls. See docs/shapes.md.
 
 The names below are imported on first use (PEP 562), so that ``import
 torchprobe.cli`` (the ``torchprobe`` command, ``--help``) does not import torch.

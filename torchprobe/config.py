@@ -151,7 +151,7 @@ class UtilityConfig(CheckedConfig):
     # on a road along +x the first is along it. Along is weighted lightly because
     # the reference's position along the path is only where the ego would be at
     # the desired speed: speed tracking carries that intent, and the ego must be
-    # free to open or close gaps. Across is 2 (was 0.5): at 0.5 the ego would
+    # free to open or close gaps. Across is 2: at 0.5 the ego would
     # straddle the lane line for the rest of an episode beside drivers who do
     # not yield (the information term outweighed the lateral error); at 2 it
     # drops back behind them instead (A.3, tests/runner/test_outcomes.py).
@@ -247,7 +247,7 @@ class BeliefConfig(CheckedConfig):
     # can follow within steps; jitter alone moves a narrowed cloud by ~0.005 per
     # step (B.2, measured). 0 = φ constant. 0.05: at 0.03 A.1 merged behind the
     # last vehicle, at 0.04 B.2's φ̂₂ fell by 0.19 within 1 s of the switch, at
-    # 0.05 by 0.30 (README, Scenarios).
+    # 0.05 by 0.30 (docs/scenarios.md).
     switch_rate: float = 0.05
     # p_k inside p̂_k(φ) in the update: "uniform" (1/K) or "predictor" (the
     # prediction's own p_k). A predictor's p_k that already follows the observed

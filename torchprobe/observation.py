@@ -3,7 +3,7 @@
 Road-agnostic: a scenario (highway-env, a dataset loader, a test) fills these
 from whatever road model it has; predictors only see tensors.
 
-Shape letters (README "Shapes"): B scenes, N agents, H history steps (last
+Shape letters (docs/shapes.md): B scenes, N agents, H history steps (last
 index = now), C candidate lanes per agent (3: keep, left, right), P polyline
 points per lane.
 

@@ -1,6 +1,6 @@
 """Batched tensor types: predictions, ego state and plan, particle beliefs.
 
-Shape letters (see README "Shapes"): B scenes, N agents, K modes, T steps,
+Shape letters (see docs/shapes.md): B scenes, N agents, K modes, T steps,
 M particles, D behaviour dimensions, S = 4 ego state dims, U = 2 control dims.
 
 Every type has ``validate()``, which raises ``ValueError`` naming the field and

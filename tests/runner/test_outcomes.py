@@ -3,7 +3,7 @@
 All five scenes run once, together in one batch (probing planner, the shipped
 defaults, seed 0; each episode ends 2 s after the merge). What is checked is
 what the paper reports: who the ego merged in front of, the belief's ranking of
-φ₂, B.2's detection of the switch, no collision (see the README's Scenarios).
+φ₂, B.2's detection of the switch, no collision (see docs/scenarios.md).
 """
 import numpy as np
 import pytest

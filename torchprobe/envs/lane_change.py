@@ -191,7 +191,7 @@ _TWO = dict(num_agents=2, agent_x=(50.0, 64.0), agent_speed=(6.0, 6.0))
 # leading vehicle), as B's ego does beside its only gap, so that it probes the
 # middle driver first, then drops back to the trailing one, then behind it: the
 # paper's three outcomes in turn (A.2, A.1, A.3). Beside the gap in front of the
-# trailing vehicle (x 57, until this release) A.2 played out as A.3: the middle
+# trailing vehicle (x 57) A.2 played out as A.3: the middle
 # driver reacts only to what is ahead of it, and the ego never got there.
 # 25 s: A.3's ego falls back past both drivers (about 30 m) and merges at 18 s.
 _A = dict(_THREE, ego_x=71.0, duration=25.0)

@@ -282,7 +282,7 @@ class Planner:
 
         Compiled once per input shape (about 20 s on 2 CPU cores) and cached on the
         planner; worthwhile for small batches, where eager torch is bound by per-op
-        overhead. See README "Performance".
+        overhead. See docs/performance.md.
         """
         if getattr(self, "_compiled", None) is None:
             def step(rows, z, m, v, step, bounds, aux):

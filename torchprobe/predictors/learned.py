@@ -1,7 +1,7 @@
 """The learned predictor (``learned``): the MLP of :mod:`.learned_model`, loaded from
 a checkpoint, turned into a world-frame mixture by the external-model adapter's
 conversion. The set-up ships a checkpoint trained by ``torchprobe predictors
-train`` on the project's own lane-change scenes (see README "Predictors")."""
+train`` on the project's own lane-change scenes (see docs/predictors.md)."""
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -19,7 +19,7 @@ sample size dropped below ``resample_threshold · M`` are resampled
 systematically with a Gaussian jitter (``jitter_std``).
 
 Three departures from that plain filter, each measured on the paper's scenes
-(``BeliefConfig``; README, Scenarios):
+(``BeliefConfig``; docs/scenarios.md):
 
 - before the reweighting, the transition of a φ that may switch: with
   probability ``switch_rate`` a driver's φ is redrawn from the prior

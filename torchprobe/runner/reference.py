@@ -123,7 +123,7 @@ class ReferenceConfig(CheckedConfig):
     # Monte Carlo lane change the probing ego flip-flopped between the gap ahead and
     # the one behind until time ran out (seed 82: 4 s towards one, then braking for
     # the other); at 50, 8 of its 10 such failures merge, and 40 other seeds are
-    # unchanged (with the probing period of 4 s, before this release). Priced from
+    # unchanged (measured with a probing period of 4 s). Priced from
     # the start instead, it locked in the first step's choice (A.1 dropped behind
     # the defensive driver). 15 since the ego starts beside the front gap: at 50,
     # A.1's ego, once it had given up on the middle driver and was falling back
