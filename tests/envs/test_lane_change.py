@@ -410,5 +410,5 @@ def test_history_buffer_slots_follow_identity():
     assert buf.vehicles == [c, b] and occ.all()
     assert m.tolist() == [[False, False, True], [True, True, True]]
     assert h[0, -1, 0] == 3.0 and h[1, :, 0].tolist() == [2.0, 2.0, 2.0]
-    with pytest.raises(ValueError):
-        buf.record([a, b, c])
+    buf.record([a, b, c], ego=np.array([3.5, 0.0]))  # more vehicles than slots: the two nearest count
+    assert buf.vehicles == [c, b]  # a (farthest) is left out, c and b keep their slots

@@ -318,6 +318,9 @@ class LaneChangeEnv(SceneEnv):
     observation_class = _StateObservation
 
     @classmethod
+    def goal_reached(self, info: dict) -> bool:
+        return bool(info["in_target_lane"])
+
     def make_scene(cls, name: str) -> LaneChangeConfig:
         return lane_change_scene(name)
 

@@ -123,6 +123,17 @@ class SceneEnv(AbstractEnv):
     def ego(self) -> Vehicle:
         return self.vehicle
 
+    # the scenario interface the closed loop uses: what the ego follows, when it is done
+
+    def route_polyline(self, spacing: float = 1.0) -> Optional[np.ndarray]:
+        """(P, 2) the ego's route to follow (scenes with a route), or None: the ego
+        merges into ``target_lane_index`` instead (lane-change scenes)."""
+        return None
+
+    def goal_reached(self, info: dict) -> bool:
+        """Whether ``info`` (of reset / step) says the ego has reached its goal."""
+        raise NotImplementedError
+
     def action_from_controls(self, acceleration: float, yaw_rate: float) -> np.ndarray:
         """The normalised action that gives the ego this acceleration [m/s²] and yaw rate [rad/s].
 

@@ -268,7 +268,7 @@ class ClosedLoop:
             if abs(1.0 / u.scene.policy_frequency - self.objective.dt) > 1e-9:
                 raise ValueError(f"scene {sc}: control step {1.0 / u.scene.policy_frequency} s differs from the "
                                  f"planner's dt {self.objective.dt} s")
-            route = u.route_polyline() if hasattr(u, "route_polyline") else None
+            route = u.route_polyline()
             if route is not None:  # intersection: no target lane; the route instead
                 v_bar, lane_y, origin_y, width = float(u.route_speed), math.nan, math.nan, math.nan
             else:
@@ -286,7 +286,7 @@ class ClosedLoop:
                 candidate=[], info=[], violation=[], phi=[], extra={k: [] for k in _RECORDED},
                 agent_phi=np.array(info["agent_phi"]), agent_defensive=np.array(info["agent_defensive"]),
                 route=route)
-            self._record_info(ep, info, N)
+            self._record_info(ep, info, N, u.goal_reached(info))
             if self.prefill_history:
                 ep.history.record_env(u)
                 ep.history.backfill(self.objective.dt)
@@ -316,14 +316,13 @@ class ClosedLoop:
             belief=initial_belief(self.belief_cfg, N, [e.generator for e in self.episodes], self.dtype, self.device))
 
     @staticmethod
-    def _record_info(ep: _Episode, info: dict, N: int) -> None:
+    def _record_info(ep: _Episode, info: dict, N: int, goal: bool) -> None:
         ag = np.zeros((N, 4))
         a = np.asarray(info["agents"], float).reshape(-1, 4)
         ag[: a.shape[0]] = a
         ep.ego.append(np.asarray(info["ego"], float))
         ep.agents.append(ag)
-        # the goal reached: in the target lane (lane change) or across (intersection)
-        ep.in_lane.append(bool(info["in_target_lane"] if "in_target_lane" in info else info["crossed"]))
+        ep.in_lane.append(goal)  # in the target lane (lane change) or across (intersection)
         ep.crashed.append(bool(info["crashed"]))
         ep.agent_phi = np.array(info["agent_phi"])
 
@@ -487,7 +486,7 @@ class ClosedLoop:
             ep.steps += 1
             ep.fallbacks += int(fell_back[i])
             ep.safety_interventions += int(intervened[i])
-            self._record_info(ep, inf, self._num_agents)
+            self._record_info(ep, inf, self._num_agents, u.goal_reached(inf))
             ep.controls.append(np.array([a, w]))
             ep.fell_back.append(bool(fell_back[i]))
             ep.safety_intervened.append(bool(intervened[i]))

@@ -197,6 +197,9 @@ class IntersectionEnv(SceneEnv):
         """Desired speed along the route [m/s]."""
         return float(self.scene.route_speed)
 
+    def goal_reached(self, info: dict) -> bool:
+        return bool(info["crossed"])
+
     def route_polyline(self, spacing: float = 1.0) -> np.ndarray:
         """(P, 2) points along the ego's route, ``spacing`` apart along the lanes, from the
         ego's initial position to the end of its exit lane (the last point exactly there)."""
