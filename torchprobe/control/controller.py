@@ -56,8 +56,8 @@ from ..config import ConfigError, PlannerConfig, from_dict, to_dict
 from ..envs.observe import HistoryBuffer, observe, vehicle_state
 from ..planner import Planner, PlanResult, braking_plan, shift_controls
 from ..predictors import Predictor, make_predictor
-from ..runner.belief_update import (agent_reference, belief_mode_probs, executed_ego_path, initial_belief,
-                                    update_belief)
+from ..runner.belief_update import (agent_reference, belief_mode_probs, belief_observer, executed_ego_path,
+                                    initial_belief, intended_ego_path, update_belief)
 from ..runner.closed_loop import to_observation
 from ..runner.reference import ReferenceConfig, candidate_costs
 from ..types import EgoState, GaussianMixture, ParticleBelief
@@ -309,12 +309,7 @@ class ProbingController:
         if self.predictor.horizon != T or abs(self.predictor.dt - dt) > 1e-9:
             raise ConfigError(f"predictor: horizon {self.predictor.horizon} / dt {self.predictor.dt} do not match "
                               f"the planner's {T} / {dt}")
-        bc = base.belief
-        self.observer: Optional[Predictor] = None
-        if bc.observation == "speed_modes":  # the belief's own observation model, as in the closed loop
-            acc = tuple(bc.observation_accelerations)
-            self.observer = make_predictor("glk_speed", horizon=T, dt=dt, num_modes=len(acc), accelerations=acc,
-                                           prior=(1.0,) * len(acc), speed_sigma=bc.observation_speed_sigma)
+        self.observer: Optional[Predictor] = belief_observer(base.belief, T, dt)  # as in the closed loop
         self._belief_probs = base.mode_probs == "belief" or (base.mode_probs == "auto" and cfg.name != "cc_mpc")
         self._ref_cfg = ReferenceConfig(progress_weight=base.progress_weight, switch_cost=base.switch_cost)
         self._fallback_decel = min(abs(cfg.fallback_decel), -cfg.accel_bounds[0])
@@ -464,7 +459,7 @@ class ProbingController:
         mixture = predicted = out.mixture  # the next update weighs the predictor's own p_k
         if self._belief_probs:
             mixture = dataclasses.replace(mixture, probs=belief_mode_probs(
-                self._belief, mixture, agents_ref, self._intended_path(obs.ego, T, dt), oc))
+                self._belief, mixture, agents_ref, intended_ego_path(obs.ego, self._prev_path, T, dt), oc))
         extra = {}
         if reference.shape[1] > 1 and (c.progress_weight > 0 or c.switch_cost > 0):
             covered = (reference[:, :, 1:, :2] - reference[:, :, :-1, :2]).norm(dim=-1).sum(-1)  # (1, C)
@@ -526,17 +521,6 @@ class ProbingController:
         mask = torch.tensor(changed, dtype=torch.bool, device=self.device)
         self._pred_state = _reset_slots(self._pred_state, self._pred_fresh, mask)
         self._obs_state = _reset_slots(self._obs_state, self._obs_fresh, mask)
-
-    def _intended_path(self, ego: Tensor, horizon: int, dt: float) -> Tensor:
-        """(1, T, 2) where the ego means to be at t = 1..T: the previous plan shifted by
-        one step (translated to the ego; its last step extrapolated), or constant
-        velocity at the first step (as the closed loop's)."""
-        if self._prev_path is None:
-            t = torch.arange(1, horizon + 1, dtype=ego.dtype, device=ego.device) * dt
-            head = torch.stack([torch.cos(ego[:, 2]), torch.sin(ego[:, 2])], -1)
-            return ego[:, None, :2] + (ego[:, 3, None] * t)[..., None] * head[:, None]
-        path = executed_ego_path(self._prev_path, ego[:, :2])
-        return torch.cat([path[:, 1:], 2 * path[:, -1:] - path[:, -2:-1]], dim=1)
 
     @staticmethod
     def _lap(timing: dict, key: str, since: float) -> float:

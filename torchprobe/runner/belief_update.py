@@ -153,6 +153,32 @@ def executed_ego_path(prev_plan_positions: Tensor, ego_now: Tensor) -> Tensor:
     return prev_plan_positions + (ego_now - prev_plan_positions[:, 0])[:, None]
 
 
+def intended_ego_path(ego: Tensor, prev_plan_positions: Optional[Tensor], horizon: int, dt: float) -> Tensor:
+    """(B, T, 2) where the ego means to be at t = 1..T from now: the previous plan
+    (``prev_plan_positions (B, T, 2)``) shifted by one step, translated to the ego's
+    position ``ego (B, 4)``, its last step extrapolated; constant velocity along
+    the heading when there is no previous plan (None)."""
+    if prev_plan_positions is None:
+        t = torch.arange(1, horizon + 1, dtype=ego.dtype, device=ego.device) * dt
+        head = torch.stack([torch.cos(ego[:, 2]), torch.sin(ego[:, 2])], -1)
+        return ego[:, None, :2] + (ego[:, 3, None] * t)[..., None] * head[:, None]
+    path = executed_ego_path(prev_plan_positions, ego[:, :2])
+    return torch.cat([path[:, 1:], 2 * path[:, -1:] - path[:, -2:-1]], dim=1)
+
+
+def belief_observer(cfg: BeliefConfig, horizon: int, dt: float):
+    """The belief's own observation model: a glk_speed predictor with
+    ``cfg.observation_accelerations`` (uniform prior) when ``cfg.observation ==
+    "speed_modes"``, else None (the planner's prediction is used)."""
+    if cfg.observation != "speed_modes":
+        return None
+    from ..predictors import make_predictor
+
+    acc = tuple(cfg.observation_accelerations)
+    return make_predictor("glk_speed", horizon=horizon, dt=dt, num_modes=len(acc), accelerations=acc,
+                          prior=(1.0,) * len(acc), speed_sigma=cfg.observation_speed_sigma)
+
+
 def belief_log_likelihood(belief: ParticleBelief, prediction: GaussianMixture, agents: AgentReference,
                           ego_path: Tensor, observed: Tensor, objective: ObjectiveConfig,
                           mode_log_likelihood: Optional[Tensor] = None,

@@ -46,8 +46,8 @@ from ..observation import AgentLanes, SceneObservation
 from ..planner import Planner, PlanResult, braking_plan, shift_controls
 from ..predictors import Predictor, make_predictor
 from ..types import EgoState
-from .belief_update import (agent_reference, belief_mode_probs, executed_ego_path, initial_belief,
-                            update_belief)
+from .belief_update import (agent_reference, belief_mode_probs, belief_observer, executed_ego_path, initial_belief,
+                            intended_ego_path, update_belief)
 from .metrics import EpisodeResult, episode_metrics
 from .config import LoopConfig
 from .reference import build_reference, candidate_costs, unused_candidate_costs
@@ -223,13 +223,9 @@ class ClosedLoop:
             raise ValueError(f"predictor: horizon {self.predictor.horizon} / dt {self.predictor.dt} do not match "
                              f"the planner's {T} / {dt}")
         self.predictor_name = loop.predictor if predictor is None else getattr(self.predictor, "name", "custom")
-        self.belief_cfg = bc = loop.belief
+        self.belief_cfg = loop.belief
         # the belief's observation model: the planner's prediction, or speed modes of its own
-        self.observer: Optional[Predictor] = None
-        if bc.observation == "speed_modes":
-            acc = tuple(bc.observation_accelerations)
-            self.observer = make_predictor("glk_speed", horizon=T, dt=dt, num_modes=len(acc), accelerations=acc,
-                                           prior=(1.0,) * len(acc), speed_sigma=bc.observation_speed_sigma)
+        self.observer: Optional[Predictor] = belief_observer(loop.belief, T, dt)
         self.reference_cfg = loop.reference
         self.env_overrides = dict(env_overrides or {})
         self.history_length = loop.history_length
@@ -429,7 +425,7 @@ class ClosedLoop:
         predicted = mixture  # the next step's belief update weighs the predictor's own p_k
         if self._belief_probs:
             mixture = dataclasses.replace(mixture, probs=belief_mode_probs(
-                rows.belief, mixture, agents_ref, self._intended_path(obs.ego, T, dt), oc))
+                rows.belief, mixture, agents_ref, intended_ego_path(obs.ego, rows.prev_path, T, dt), oc))
         cand_cost = None
         if reference.dim() == 4 and (rc.progress_weight > 0 or rc.switch_cost > 0):
             cand_cost = candidate_costs(reference, speed * (T * dt), rows.chosen, rc, switching=~probing)
@@ -512,17 +508,6 @@ class ClosedLoop:
         rows.prev_pred = plan["predicted"]
         rows.prev_agents = plan["agents"]
         rows.prev_path = states[:, 1:, :2]
-
-    def _intended_path(self, ego: Tensor, horizon: int, dt: float) -> Tensor:
-        """(B, T, 2) where the ego means to be at t = 1..T from now: the previous plan
-        shifted by one step (translated to the ego's position; its last step
-        extrapolated), or constant velocity at the first step."""
-        if self.rows.prev_path is None:
-            t = torch.arange(1, horizon + 1, dtype=ego.dtype, device=ego.device) * dt
-            head = torch.stack([torch.cos(ego[:, 2]), torch.sin(ego[:, 2])], -1)
-            return ego[:, None, :2] + (ego[:, 3, None] * t)[..., None] * head[:, None]
-        path = executed_ego_path(self.rows.prev_path, ego[:, :2])
-        return torch.cat([path[:, 1:], 2 * path[:, -1:] - path[:, -2:-1]], dim=1)
 
     def _lap(self, key: str, since: float) -> float:
         now = time.perf_counter()
