@@ -137,7 +137,8 @@ def test_markdown_content_and_determinism(table, rows):
 def test_csv_round_trip(table):
     parsed = list(csv.DictReader(io.StringIO(table.to_csv())))
     recs = table.records()
-    assert len(parsed) == len(recs) == 3 * len(LANE_CHANGE_METRICS) + 2 * len(LANE_CHANGE_METRICS)
+    paired_metrics = [m for m in LANE_CHANGE_METRICS if m.kind != "survival"]  # success by t: no paired test
+    assert len(parsed) == len(recs) == 3 * len(LANE_CHANGE_METRICS) + 2 * len(paired_metrics)
     for got, want in zip(parsed, recs):
         for k, v in want.items():
             if v is None:
@@ -213,3 +214,52 @@ def test_t_method(rows):
     s = t.cells[("cc_mpc", "gap_behind")]
     assert (s.mean, s.lo, s.hi) == stats.mean_interval(vals, method="t")
     assert "Student t" in t.to_markdown()
+
+
+# --------------------------------------------------------------------------- success by t (Kaplan–Meier)
+
+
+def _timed(planner, seed, success, t, duration, collision=False):
+    return {"scene": "MC", "seed": seed, "planner": planner, "predictor": "gt", "success": success,
+            "collision": collision, "time_to_merge": t if success else None, "duration": duration}
+
+
+def test_success_by_rows_are_kaplan_meier():
+    from torchprobe.evaluation import survival
+
+    # a: merges at 8, 12, 12 and 18 s; one collision at 9 s (censored); one time-out at 25 s
+    a = [_timed("a", 0, True, 8.0, 10.0), _timed("a", 1, True, 12.0, 14.0), _timed("a", 2, True, 12.0, 14.0),
+         _timed("a", 3, True, 18.0, 20.0), _timed("a", 4, False, None, 9.0, collision=True),
+         _timed("a", 5, False, None, 25.0)]
+    # b: stopped at 12 s (max_steps) without merging, except one merge at 5 s
+    b = [_timed("b", s, s == 0, 5.0, 12.0) for s in range(6)]
+    t = summarize(a + b, LANE_CHANGE_METRICS, reference="a", resamples=R)
+    by = {m.at: m for m in LANE_CHANGE_METRICS if m.kind == "survival"}
+    assert sorted(by) == [10.0, 15.0, 20.0, 25.0] and all(m.event_time == "time_to_merge" for m in by.values())
+    # by hand: at 8 s 6 at risk, 1 merge -> S = 5/6; the collision leaves at 9 s; at 12 s 4 at risk, 2 merge
+    # -> S = 5/6 * 2/4; at 18 s 2 at risk, 1 merge -> S = 5/6 * 1/2 * 1/2
+    for at, s_at, events in [(10.0, 5 / 6, 1), (15.0, 5 / 12, 3), (20.0, 5 / 24, 4), (25.0, 5 / 24, 4)]:
+        cell = t.cells[("a", by[at].key)]
+        assert (cell.n, cell.events) == (6, events)
+        assert cell.rate == pytest.approx(1 - s_at, abs=1e-12)
+        km = survival.kaplan_meier([8, 12, 12, 18, 9, 25], [1, 1, 1, 1, 0, 0])
+        lo, hi = km.success_at(at)[1:]
+        assert (cell.lo, cell.hi) == (lo, hi) and lo < cell.rate < hi
+    # b: every episode ended by 12 s, one merged: S(10) = 5/6 is known, S(15) is not
+    assert t.cells[("b", by[10.0].key)].rate == pytest.approx(1 / 6)
+    assert t.cell_text("b", by[15.0]) == "–" and t.cells[("b", by[15.0].key)].n == 6
+    md = t.to_markdown()
+    assert "| Success by 15 s ↑ | 58.3 % [" in md and "Kaplan–Meier" in md
+    paired_part = md.split("Paired tests")[1]
+    assert "Success by" not in paired_part.split("\n\n")[1]  # no paired test of these rows
+    assert ("b", by[10.0].key) not in t.paired
+    rec = next(r for r in t.records() if r["planner"] == "b" and r["metric"] == by[15.0].key)
+    assert rec["value"] is None and rec["n"] == 6
+    json.dumps(t.to_dict(), allow_nan=False)
+    # rows without a duration (older lines, hand-built rows) leave the non-successes out; no rows: "–"
+    assert summarize([dict(r, duration=None) for r in a], resamples=R).cells[("a", by[10.0].key)].n == 4
+    inter = summarize([dict(r, duration=None) for r in a], INTERSECTION_METRICS, resamples=R)
+    assert INTERSECTION_METRICS[3].event_time == "time_to_cross"
+    assert inter.cell_text("a", INTERSECTION_METRICS[3]) == "–"
+    with pytest.raises(ValueError, match="event_time"):
+        Metric("x", "X", kind="survival")

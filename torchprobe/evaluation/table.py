@@ -5,6 +5,11 @@ Rows are the dicts of :meth:`torchprobe.runner.metrics.EpisodeResult.to_dict`
 (columns) and metric (rows), n, the rate or mean and its interval, and for each
 baseline a paired test of the reference planner against it over episodes
 matched on (scene, seed). :class:`EvalTable` renders Markdown, CSV and JSON.
+
+A column is whatever the rows' ``planner`` holds: ``torchprobe eval`` comparing
+predictors relabels its rows ``planner/predictor`` (one column per arm) first.
+The "success by t" rows are Kaplan–Meier estimates (:mod:`.survival`): 1 - S(t)
+of the time to merge / cross, episodes without success censored at their end.
 """
 from __future__ import annotations
 
@@ -14,7 +19,7 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Iterable, Mapping, Optional, Sequence, Union
 
-from . import stats
+from . import stats, survival
 
 DEFAULT_ORDER = ("cc_mpc", "no_probing", "probing")
 MISSING = "–"  # en dash: cell with no defined value (n = 0)
@@ -23,9 +28,11 @@ MISSING = "–"  # en dash: cell with no defined value (n = 0)
 @dataclass(frozen=True)
 class Metric:
     """One table row. kind "rate": bool per episode, shown in %; kind "mean":
-    float per episode in ``unit``, averaged where defined (not None/NaN).
-    higher_is_better: None where neither direction is better; digits: decimals
-    of a mean cell."""
+    float per episode in ``unit``, averaged where defined (not None/NaN); kind
+    "survival": 1 - Kaplan–Meier S(``at``) of the row key ``event_time``
+    (successes are events there, other episodes censored at ``duration``), in %,
+    with no paired test. higher_is_better: None where neither direction is
+    better; digits: decimals of a mean cell."""
 
     key: str
     label: str
@@ -33,10 +40,14 @@ class Metric:
     unit: str = ""
     higher_is_better: Optional[bool] = None
     digits: int = 2
+    event_time: Optional[str] = None  # kind "survival": time_to_merge / time_to_cross
+    at: Optional[float] = None  # kind "survival": [s]
 
     def __post_init__(self):
-        if self.kind not in ("rate", "mean"):
-            raise ValueError(f"Metric {self.key!r}: kind must be 'rate' or 'mean', got {self.kind!r}")
+        if self.kind not in ("rate", "mean", "survival"):
+            raise ValueError(f"Metric {self.key!r}: kind must be 'rate', 'mean' or 'survival', got {self.kind!r}")
+        if self.kind == "survival" and (not self.event_time or self.at is None):
+            raise ValueError(f"Metric {self.key!r}: kind 'survival' needs event_time and at")
 
     @property
     def title(self) -> str:
@@ -56,9 +67,18 @@ _SAFETY = (Metric("min_gap", "Min gap", "mean", "m", True),
            Metric("min_ttc", "Min TTC", "mean", "s", True),
            Metric("safety_interventions", "Safety interventions / episode", "mean", "", False))
 
+
+
+def success_by_metric(event_time: str, at: float) -> Metric:
+    """The "Success by <at> s" row: 1 - Kaplan–Meier S(at) of ``event_time``."""
+    return Metric(f"success_by_{at:g}s", f"Success by {at:g} s", "survival", "", True, event_time=event_time,
+                  at=float(at))
+
+
 LANE_CHANGE_METRICS: tuple[Metric, ...] = (
     _SUCCESS, _COLLISION,
     Metric("time_to_merge", "Time to merge", "mean", "s", False),
+    *(success_by_metric("time_to_merge", t) for t in survival.SUCCESS_BY_S),
     Metric("gap_ahead", "Gap to vehicle ahead", "mean", "m", True),
     Metric("gap_behind", "Gap to vehicle behind", "mean", "m", True),
     _SPEED, _JERK, _ANG_JERK, *_SAFETY,
@@ -66,10 +86,11 @@ LANE_CHANGE_METRICS: tuple[Metric, ...] = (
 INTERSECTION_METRICS: tuple[Metric, ...] = (
     _SUCCESS, _COLLISION,
     Metric("time_to_cross", "Time to cross", "mean", "s", False),
+    *(success_by_metric("time_to_cross", t) for t in survival.SUCCESS_BY_S),
     _SPEED, _JERK, _ANG_JERK, *_SAFETY,
 )
 
-Summary = Union[stats.RateSummary, stats.MeanSummary]
+Summary = Union[stats.RateSummary, stats.MeanSummary, survival.SuccessBy]
 
 
 def _num(x: Any) -> Any:
@@ -89,8 +110,8 @@ def _p_text(p: float) -> str:
 class EvalTable:
     """Summaries of one evaluation.
 
-    cells[(planner, metric.key)]: RateSummary / MeanSummary (n = 0 where the
-        metric is never defined for that planner).
+    cells[(planner, metric.key)]: RateSummary / MeanSummary / survival.SuccessBy
+        (n = 0 where the metric is never defined for that planner).
     paired[(baseline, metric.key)]: PairedTest of ``reference`` (A) vs baseline (B).
     n_episodes[planner]: rows of that planner.
     unmatched[baseline]: (reference episodes without a baseline match, baseline
@@ -121,6 +142,10 @@ class EvalTable:
         s = self.cells[(planner, metric.key)]
         if s.n == 0:
             return MISSING
+        if isinstance(s, survival.SuccessBy):
+            if not math.isfinite(s.rate):  # every episode ended before t: S(t) unknown
+                return MISSING
+            return f"{100 * s.rate:.1f} % [{100 * s.lo:.1f}, {100 * s.hi:.1f}]"
         if isinstance(s, stats.RateSummary):
             return f"{100 * s.rate:.1f} % [{100 * s.lo:.1f}, {100 * s.hi:.1f}]"
         d = metric.digits
@@ -149,6 +174,11 @@ class EvalTable:
         text = (f"Episodes: {ns}. Rates: Wilson score {c} CI. Means: {ci} {c} CI over the episodes where "
                 f"the value is defined (times and gaps: episodes that merged/crossed; min TTC: episodes that "
                 f"closed in on an agent).")
+        if any(m.kind == "survival" for m in self.metrics):
+            text += (f" Success by t: 1 - Kaplan–Meier survival of the time to merge/cross at t, episodes that "
+                     f"did not succeed (time limit, collision) censored at their end, log-log Greenwood {c} CI (at 0 "
+                     f"or 100 %, where it has no width: Wilson over the episodes not censored before t); "
+                     f"– where every episode ended before t; not in the paired tests.")
         if self.baselines:
             um = "; ".join(f"{b} {self.unmatched.get(b, (0, 0))[0]}/{self.unmatched.get(b, (0, 0))[1]}"
                            for b in self.baselines)
@@ -172,7 +202,8 @@ class EvalTable:
         if self.baselines:
             out += ["", f"Paired tests, {self.reference} vs baseline:", ""]
             out += table(["Metric", *(f"vs {b}" for b in self.baselines)],
-                         ([m.title, *(self.paired_text(b, m) for b in self.baselines)] for m in self.metrics))
+                         ([m.title, *(self.paired_text(b, m) for b in self.baselines)] for m in self.metrics
+                          if m.kind != "survival"))
         out += ["", self.footnote()]
         return "\n".join(out) + "\n"
 
@@ -188,7 +219,7 @@ class EvalTable:
         for p in self.planners:
             for m in self.metrics:
                 s = self.cells[(p, m.key)]
-                value = s.rate if isinstance(s, stats.RateSummary) else s.mean
+                value = s.mean if isinstance(s, stats.MeanSummary) else s.rate
                 recs.append(dict(row="summary", planner=p, baseline=None, metric=m.key, label=m.title, n=s.n,
                                  value=value, lo=s.lo, hi=s.hi, statistic=None, p=None))
         for b in self.baselines:
@@ -255,6 +286,8 @@ def summarize(rows: Iterable[Mapping], metrics: Sequence[Metric] = LANE_CHANGE_M
     (no paired section if it is None or not a column). A metric key absent from
     a planner's rows gives n = 0 (shown "–"). method/seed/resamples: interval of
     the means and of the paired differences (see :func:`stats.mean_interval`).
+    Kind "survival" metrics: :func:`survival.success_by` of the planner's rows
+    (n: the rows with the times they need), no paired test.
     """
     rows = list(rows)
     cols = _planner_order(rows, planners)
@@ -263,6 +296,10 @@ def summarize(rows: Iterable[Mapping], metrics: Sequence[Metric] = LANE_CHANGE_M
     cells: dict[tuple[str, str], Summary] = {}
     for p in cols:
         for m in metrics:
+            if m.kind == "survival":
+                km = survival.estimate(per[p], m.event_time, confidence)
+                cells[(p, m.key)] = survival.success_by(km, m.at)
+                continue
             vals = [r.get(m.key) for r in per[p]]
             try:
                 cells[(p, m.key)] = (stats.rate_summary(vals, confidence) if m.kind == "rate"
@@ -280,6 +317,8 @@ def summarize(rows: Iterable[Mapping], metrics: Sequence[Metric] = LANE_CHANGE_M
             keys = [k for k in ref if k in base]  # reference order: deterministic
             unmatched[b] = (len(ref) - len(keys), len(base) - len(keys))
             for m in metrics:
+                if m.kind == "survival":
+                    continue
                 xa = [ref[k].get(m.key) for k in keys]
                 xb = [base[k].get(m.key) for k in keys]
                 test = stats.mcnemar_exact if m.kind == "rate" else stats.wilcoxon_paired

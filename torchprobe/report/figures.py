@@ -407,3 +407,60 @@ def phi2_figure(results, dt: float = 0.1):
     axes[0].plot([], [], "--", color="0.3", lw=1, label="true")
     axes[0].legend(fontsize=7, loc="best")
     return fig
+
+
+# --------------------------------------------------------------------------- success vs time limit
+
+
+def success_curve(curves: Mapping[str, Any], xlabel: str = "time to merge (s)",
+                  marks: Sequence[float] = (), censor_ticks: bool = True):
+    """Success as a function of the time limit: one step curve per arm of
+    1 - S(t) (Kaplan–Meier survival of the time to merge / cross) with its
+    confidence band shaded.
+
+    Args:
+        curves: {label: estimate}, each a ``KaplanMeier``
+            (:mod:`torchprobe.evaluation.survival`: its ``step()`` gives ``x``,
+            ``survival``, ``lower``, ``upper``, the values from each x on), or a
+            mapping with those keys (optionally ``censored``: times to tick, and
+            ``n``).
+        xlabel: the time axis' label.
+        marks: times [s] drawn as dotted vertical lines (the table's "success by" times).
+        censor_ticks: a "|" on each curve at each censored episode's end.
+
+    A curve that reaches 100 % (every episode succeeded) is known from then on and
+    is drawn on to the end of the longest one. The band is Greenwood's as given:
+    it has no width where the estimate is 0 or 100 %.
+    """
+    if not curves:
+        raise ValueError("curves: expected at least one arm")
+    fig = _figure((6.4, 4.0))
+    ax = fig.subplots()
+    steps = {label: (est.step() if hasattr(est, "step") else est) for label, est in curves.items()}
+    x_end = max((float(np.asarray(st["x"], dtype=float)[-1]) for st in steps.values() if len(st["x"])), default=0.0)
+    for (label, est), color in zip(curves.items(), _colors(len(curves))):
+        step = steps[label]
+        x = np.asarray(step["x"], dtype=float)
+        y = 1.0 - np.asarray(step["survival"], dtype=float)
+        lo = 1.0 - np.asarray(step["upper"], dtype=float)
+        hi = 1.0 - np.asarray(step["lower"], dtype=float)
+        if x.size and y[-1] == 1.0 and x[-1] < x_end:  # S = 0: nothing left to happen
+            x, y, lo, hi = (np.append(a, v) for a, v in ((x, x_end), (y, y[-1]), (lo, lo[-1]), (hi, hi[-1])))
+        n = getattr(est, "n", None) if hasattr(est, "step") else est.get("n")
+        ax.step(x, y, where="post", color=color, lw=1.6, label=label if n is None else f"{label} (n={n})")
+        ax.fill_between(x, lo, hi, step="post", color=color, alpha=0.18, lw=0)
+        cens = getattr(est, "censored", None) if hasattr(est, "step") else est.get("censored")
+        if censor_ticks and cens is not None and len(cens) and x.size:
+            c = np.asarray(cens, dtype=float)
+            idx = np.clip(np.searchsorted(x, c, side="right") - 1, 0, x.size - 1)
+            ax.plot(c, y[idx], "|", color=color, ms=7, mew=1.2)
+    for t in marks:
+        ax.axvline(float(t), color="0.5", ls=":", lw=0.9)
+    ax.set_xlim(left=0.0)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("success by t (1 − Kaplan–Meier)")
+    ax.set_title("Success as a function of the time limit", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    return fig
