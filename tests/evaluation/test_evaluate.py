@@ -16,12 +16,13 @@ import warnings
 import pytest
 import yaml
 
-from torchprobe.config import ConfigError
+from torchprobe.config import ConfigError, to_dict
 from torchprobe.evaluation.cli import add_eval_command
 from torchprobe.evaluation.cli import main as eval_main
 from torchprobe.evaluation.config import load_eval_config
-from torchprobe.evaluation.evaluate import default_folder, make_chunks, run_evaluation, strip_timing, timing_summary
-from torchprobe.evaluation.store import ResultStore, episode_key
+from torchprobe.evaluation.evaluate import (ArmStore, default_folder, make_chunks, run_evaluation, strip_timing,
+                                            timing_summary)
+from torchprobe.evaluation.store import ResultStore, StoreWarning, episode_key
 
 # 3 MC scenes x 2 planners, 5 steps each, 3 Adam iterations: a few seconds of work
 TINY = ["episodes=3", "planners=[no_probing,probing]", "max_steps=5", "planner.iterations=3", "batch_size=2"]
@@ -114,6 +115,123 @@ def test_resume_refuses_a_config_written_before_a_field_existed(in_process):
     path.write_text(yaml.safe_dump(saved, sort_keys=False))
     with pytest.raises(ConfigError, match=r"planner\.chance\.circles: saved 'absent \(written by an older"):
         run_evaluation(tiny(), folder, progress=False)
+
+
+def test_a_folder_written_before_predictors_existed_resumes(in_process, tmp_path):
+    # config.yaml of an older torchprobe has no `predictors`: () does what that run did
+    cfg, folder, out = in_process
+    copy = tmp_path / "run"
+    shutil.copytree(folder, copy)
+    saved = to_dict(cfg)  # (an earlier test edits the fixture's config.yaml)
+    assert saved.pop("predictors") == []
+    (copy / "config.yaml").write_text(yaml.safe_dump(saved, sort_keys=False))
+    again = run_evaluation(tiny("workers=1", "dashboard=false"), copy, progress=False)
+    assert again.episodes_run == 0 and again.rows == out.rows
+    assert again.table.planners == ("no_probing", "probing")  # columns keyed as before
+    assert yaml.safe_load((copy / "config.yaml").read_text())["predictors"] == []  # rewritten: dashboard changed
+    # ... but not with predictors now listed (said once)
+    with pytest.raises(ConfigError, match=r"predictors: saved \[\], now \['glk_speed', 'constant_velocity'\]") as e:
+        run_evaluation(tiny("predictors=[glk_speed, constant_velocity]"), copy, progress=False)
+    assert str(e.value).count("predictors:") == 1
+
+
+# 2 seeds x 1 planner x 2 predictors; dashboard without videos (the labels, the success curve)
+ARMS = ["planners=[probing]", "predictors=[glk_speed, constant_velocity]", "episodes=2", "workers=1",
+        "video_episodes=0"]
+
+
+@pytest.fixture(scope="module")
+def arms_run(tmp_path_factory):
+    cfg = tiny(*ARMS)
+    folder = tmp_path_factory.mktemp("arms") / "run"
+    return cfg, folder, run_evaluation(cfg, folder, progress=False)
+
+
+def test_predictors_are_arms_on_the_same_seeds(arms_run):
+    cfg, folder, out = arms_run
+    assert [a.label for a in cfg.arms] == ["probing/glk_speed", "probing/constant_velocity"]
+    assert out.episodes_run == 4
+    assert [(r["planner"], r["predictor"], r["seed"]) for r in out.rows] == [
+        ("probing", q, s) for q in ("glk_speed", "constant_velocity") for s in (0, 1)]
+    for s in (0, 1):  # same seeds, same scenes
+        a, b = (r for r in out.rows if r["seed"] == s)
+        assert a["agent_phi"] == b["agent_phi"]
+    t = out.table
+    assert t.planners == ("probing/glk_speed", "probing/constant_velocity") and t.reference == "probing/glk_speed"
+    assert t.baselines == ("probing/constant_velocity",) and t.unmatched == {"probing/constant_velocity": (0, 0)}
+    assert t.paired[("probing/constant_velocity", "success")].n_pairs == 2
+    assert "success_by_10s" in {m.key for m in t.metrics}
+    md = (folder / "table.md").read_text()
+    assert "| Metric | probing/glk_speed | probing/constant_velocity |" in md and "vs probing/constant_velocity" in md
+    assert "Success by 25 s" in md
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["arms"] == ["probing/glk_speed", "probing/constant_velocity"]
+    assert summary["predictors"] == ["glk_speed", "constant_velocity"] and summary["episodes"]["total"] == 4
+    assert (folder / "figures" / "success_curve.png").stat().st_size > 1000
+    assert {p.name for p in (folder / "tensorboard").iterdir() if p.is_dir()} == {"probing_glk_speed",
+                                                                                 "probing_constant_velocity"}
+    from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer
+
+    mux = EventMultiplexer().AddRunsFromDirectory(str(folder / "tensorboard"))
+    mux.Reload()
+    assert {"eval/success_curve", "eval/metric_bars"} <= set(mux.Runs()["."]["images"])
+
+
+def test_arms_resume_by_planner_predictor_and_seed(arms_run, tmp_path):
+    cfg, folder, out = arms_run
+    copy = tmp_path / "run"
+    shutil.copytree(folder, copy)
+    lines = (copy / "results.jsonl").read_text().splitlines(keepends=True)
+    keep = [ln for ln in lines if not (json.loads(ln)["predictor"] == "constant_velocity"
+                                       and json.loads(ln)["seed"] == 1)]
+    assert len(keep) == 3
+    (copy / "results.jsonl").write_text("".join(keep))
+    again = run_evaluation(tiny(*ARMS, "dashboard=false"), copy, progress=False)
+    assert (again.episodes_run, again.episodes_skipped) == (1, 3)
+    assert _by_key(again.rows) == _by_key(out.rows) and len(again.rows) == 4
+    # ResultStore's own key (planner, scene, seed) would see one episode per seed here
+    with pytest.warns(StoreWarning, match="duplicate"):
+        assert len(ResultStore(copy / "results.jsonl").load()) == 2
+
+
+def test_arm_store_keeps_predictors_apart_and_drops_true_duplicates(tmp_path):
+    store = ArmStore(tmp_path / "results.jsonl")
+    rows = [dict(planner="probing", predictor=q, scene="MC", seed=0) for q in ("a", "b")]
+    store.append(rows + rows[:1])
+    with pytest.warns(StoreWarning, match=r"1 duplicate.*'probing', 'a', 'MC', 0"):
+        assert store.load() == rows
+    with open(store.path, "ab") as fh:  # a torn last line: repaired as ResultStore repairs it
+        fh.write(b'{"planner": "probing", "predic')
+    with pytest.warns(StoreWarning) as got:
+        assert store.load() == rows
+    assert any("truncated" in str(w.message) for w in got)
+    assert store.path.read_bytes().endswith(b"\n")
+    assert ArmStore(tmp_path / "absent.jsonl").load() == []
+
+
+def test_predictors_config_checks_and_chunks(tmp_path):
+    for bad, match in [("predictors=[glk, glk]", "predictors: listed more than once: glk"),
+                       ("predictors=['', glk]", r"predictors\[0\]: expected a predictor name")]:
+        with pytest.raises(ConfigError, match=match):
+            load_eval_config(None, [bad])
+    # names are checked when the run starts, before any folder exists, with a did-you-mean
+    with pytest.raises(ConfigError, match=r"config\.predictors\[1\]: unknown predictor 'constant_velocty' "
+                                          r"\(did you mean 'constant_velocity'\?\)"):
+        run_evaluation(tiny("predictors=[glk_speed, constant_velocty]"), tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
+    cfg = load_eval_config(None, ["episodes=3", "batch_size=2", "planners=[cc_mpc,probing]",
+                                  "predictors=[glk_speed,learned]", "loop.history_length=8"])
+    chunks = make_chunks(cfg, done={("probing", "learned", "MC", 0), ("probing", "MC", 1)})
+    assert [(c.planner, c.predictor, c.seeds) for c in chunks] == [
+        ("cc_mpc", "glk_speed", (0, 1)), ("cc_mpc", "learned", (0, 1)), ("probing", "glk_speed", (0, 1)),
+        ("probing", "learned", (1, 2)), ("cc_mpc", "glk_speed", (2,)), ("cc_mpc", "learned", (2,)),
+        ("probing", "glk_speed", (2,))]
+    assert all(c.by_predictor and c.loop.history_length == 8 for c in chunks)
+    assert chunks[3].keys() == [("probing", "learned", "MC", 1), ("probing", "learned", "MC", 2)]
+    assert default_folder(cfg, tmp_path).name.startswith("MC__cc_mpc+probing__glk_speed+learned__0__")
+    one = load_eval_config(None, ["predictors=[learned]"])  # one predictor: it replaces loop.predictor
+    assert [a.label for a in one.arms] == ["cc_mpc", "no_probing", "probing"]
+    assert {c.predictor for c in make_chunks(one, set())} == {"learned"}
 
 
 def test_unknown_scene_fails_when_the_run_starts_not_when_loading(tmp_path):

@@ -15,6 +15,8 @@ Run every planner on the same Monte Carlo scenes and build the paper-style table
 
 Each (planner, seed) for seeds first_seed .. first_seed+episodes-1 is one
 closed-loop episode; every planner runs the same seeds, hence the same scenes.
+With --set predictors=[...] (two or more predictor names), each (planner,
+predictor) pair is one arm, labelled planner/predictor, on those same seeds.
 Episodes run in parallel worker processes (or Ray tasks), batch_size episodes
 of one planner per batched planner call, and each finished batch is appended
 to results.jsonl at once: an interrupted evaluation loses only the batches
@@ -30,6 +32,11 @@ examples:
   torchprobe eval --preset configs/eval_lane_change.yaml --set episodes=10 \\
       --set planner.iterations=20 --workers 2
 
+  # predictors compared end to end: one arm per (planner, predictor), same seeds
+  # (a plug-in's predictor too: torchprobe --import MODULE eval ...)
+  torchprobe eval --preset configs/eval_lane_change.yaml --set 'planners=[probing]' \
+      --set 'predictors=[glk_speed, learned, constant_velocity]'
+
   # on Ray: a private local Ray (one task per batch), or an existing cluster
   torchprobe eval --preset configs/eval_lane_change.yaml --backend ray
   torchprobe eval --preset configs/eval_lane_change.yaml --backend ray --set ray_address=auto
@@ -42,11 +49,13 @@ where results go:
   (under --out-root; <name>__<time>/ with --set name=...), holding:
     config.yaml    the resolved config
     results.jsonl  one episode per line, appended as each batch finishes
-    table.md       the table (also printed), table.csv the same as data
+    table.md       the table (also printed; "success by 10/15/20/25 s": Kaplan-Meier),
+                   table.csv the same as data
     summary.json   table, episode counts, and the timing split (also printed)
-    tensorboard/   the dashboard (every episode; the first video_episodes seeds
-                   of each planner re-run recorded, with GIFs)
-    figures/       metric bars with 95 % intervals, sample trajectories, risk
+    tensorboard/   the dashboard (every episode, one run per arm; the first
+                   video_episodes seeds of each arm re-run recorded, with GIFs)
+    figures/       metric bars with 95 % intervals, success vs time limit
+                   (Kaplan-Meier, 95 % bands), sample trajectories, risk
                    (paper Fig. 2) and φ₂ (Fig. 4) plots
 
 resuming:
@@ -137,7 +146,8 @@ def _cmd_eval(args) -> int:
     print(format_timing(out.timing, out.episodes_run, out.episodes_skipped))
     print(f"\nrun folder: {out.folder}  (table.md, table.csv, summary.json, results.jsonl, config.yaml)")
     if cfg.dashboard:
-        print(f"figures:    {out.folder / 'figures'}  (metric bars, sample trajectories, Fig. 2 / Fig. 4)")
+        print(f"figures:    {out.folder / 'figures'}  (metric bars, success curve, sample trajectories, "
+              f"Fig. 2 / Fig. 4)")
         print(f"open the dashboard:  tensorboard --logdir {out.folder / 'tensorboard'} --host 127.0.0.1")
     return 0
 

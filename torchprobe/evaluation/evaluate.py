@@ -1,8 +1,9 @@
 """The Monte Carlo evaluation engine: planners x seeds, resumable, in parallel.
 
 ``run_evaluation(cfg, out_dir)`` runs every (planner, seed) of an
-:class:`~torchprobe.evaluation.config.EvalConfig` that its run folder does not
-hold yet, and rebuilds the tables from everything it holds::
+:class:`~torchprobe.evaluation.config.EvalConfig` (every (planner, predictor,
+seed) where it lists ``predictors``: one arm per pair) that its run folder does
+not hold yet, and rebuilds the tables from everything it holds::
 
     runs/<scene>__<planners>__<first_seed>__<time>/   (or the out_dir you pass)
         config.yaml     the fully resolved EvalConfig
@@ -15,8 +16,9 @@ How the work runs:
 
 - Work list: every (planner, seed) for seeds first_seed .. first_seed+episodes-1,
   so every planner sees the same scenes. Episodes already in ``results.jsonl``
-  are skipped (key: planner, scene, seed).
-- The rest is cut into chunks of at most ``batch_size`` seeds of one planner,
+  are skipped (key: planner, scene, seed; with ``predictors`` planner,
+  predictor, scene, seed, see :meth:`EvalConfig.episode_key`).
+- The rest is cut into chunks of at most ``batch_size`` seeds of one arm,
   ordered by seed block first, so an interrupted run holds roughly the same
   seeds for every planner. A chunk is one ``run_episodes`` call (one batched
   planner call per control step) in a worker with one torch thread.
@@ -26,8 +28,8 @@ How the work runs:
 - Backends: "local" (a spawn ProcessPoolExecutor; ``workers=1`` runs in this
   process, for debugging) or "ray" (:mod:`.ray_backend`).
 - Plug-ins: each chunk carries the modules a worker imports before it runs
-  (:func:`worker_imports`: those of ``torchprobe --import`` and the module of
-  a plug-in predictor), so a predictor registered by a plug-in exists there too.
+  (:func:`worker_imports`: those of ``torchprobe --import`` and the modules of
+  plug-in predictors), so a predictor registered by a plug-in exists there too.
 - Ctrl-C (SIGINT): no new chunks, the store stays consistent, and
   :class:`EvalInterrupted` (a KeyboardInterrupt) says how to resume.
 
@@ -49,6 +51,7 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,7 +62,7 @@ import yaml
 from ..config import ConfigError, PlannerConfig, read_yaml_file, to_dict
 from ..runner.config import LoopConfig
 from .config import EXECUTION_FIELDS, EvalConfig, config_differences, fields_absent, load_eval_config
-from .store import ResultStore, episode_key
+from .store import ResultStore, StoreWarning, _parse, episode_key
 
 #: Row fields that depend on the machine and the batching, not on the episode.
 TIMING_FIELDS = ("planner_ms", "wall_s", "batch_id", "timing")
@@ -77,13 +80,66 @@ def strip_timing(row: dict) -> dict:
 # --------------------------------------------------------------------------- work units
 
 
+def row_key(row: dict, by_predictor: bool = False) -> tuple:
+    """The resume key of a result row: :func:`~.store.episode_key` (planner,
+    scene, seed), or with ``by_predictor`` (planner, predictor, scene, seed)."""
+    if by_predictor:
+        return (str(row["planner"]), str(row.get("predictor")), str(row["scene"]), int(row["seed"]))
+    return episode_key(row)
+
+
+class ArmStore(ResultStore):
+    """A :class:`ResultStore` whose episodes are told apart by (planner, predictor,
+    scene, seed): one planner's episodes of one seed with two predictors are two
+    episodes here, where ResultStore's own duplicate check (planner, scene, seed)
+    would keep only the first. Loading still repairs a torn last line (ResultStore's
+    load, its duplicate warning silenced), then re-reads the rows and drops true
+    duplicates of this key, with a :class:`StoreWarning`."""
+
+    def load(self, repair: bool = True) -> list[dict]:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r".*duplicate episode", category=StoreWarning)
+            super().load(repair)  # validates every line; truncates a torn last one (with its warning)
+        try:
+            data = self.path.read_bytes()
+        except FileNotFoundError:
+            return []
+        seen: set = set()
+        out, dupes = [], []
+        for raw in data.split(b"\n")[:-1]:  # after the last newline: nothing, or (repair=False) a torn line
+            row, err = _parse(raw)
+            if err is not None:  # only a damaged last line gets here (load raised on any other)
+                continue
+            k = row_key(row, True)
+            if k in seen:
+                dupes.append(k)
+                continue
+            seen.add(k)
+            out.append(row)
+        if dupes:
+            warnings.warn(f"{self.path}: {len(dupes)} duplicate episode(s) ignored (the first line of each is "
+                          f"kept), e.g. {dupes[0]}", StoreWarning, stacklevel=2)
+        return out
+
+    def done_keys(self) -> set:
+        """The (planner, predictor, scene, seed) keys of the stored episodes."""
+        return {row_key(r, True) for r in self.load()}
+
+
+def open_store(cfg: EvalConfig, path: Path) -> ResultStore:
+    """The run folder's store: keyed as :meth:`EvalConfig.episode_key` keys it."""
+    return ArmStore(path) if cfg.predictors else ResultStore(path)
+
+
 @dataclass(frozen=True)
 class Chunk:
-    """Up to ``batch_size`` episodes of one planner, run together in one worker.
+    """Up to ``batch_size`` episodes of one arm (planner and ``loop.predictor``), run
+    together in one worker.
 
     Picklable (sent to worker processes and Ray tasks as is). ``imports``: plug-in
     modules (names or .py paths, see :func:`torchprobe.registry.import_plugin`)
-    the worker imports first.
+    the worker imports first. ``by_predictor``: its episodes are keyed with their
+    predictor (the config lists ``predictors``).
     """
 
     scene: str
@@ -92,12 +148,24 @@ class Chunk:
     seeds: tuple[int, ...]
     max_steps: Optional[int]
     imports: tuple[str, ...] = ()
+    by_predictor: bool = False
 
     @property
     def planner(self) -> str:
         return self.planner_cfg.name
 
+    @property
+    def predictor(self) -> str:
+        return self.loop.predictor
+
+    @property
+    def what(self) -> str:
+        """"planner P" or "planner P, predictor Q", for messages."""
+        return f"planner {self.planner}" + (f", predictor {self.predictor}" if self.by_predictor else "")
+
     def keys(self) -> list[tuple]:
+        if self.by_predictor:
+            return [(self.planner, self.predictor, self.scene, s) for s in self.seeds]
         return [(self.planner, self.scene, s) for s in self.seeds]
 
 
@@ -135,33 +203,37 @@ def init_worker() -> None:
 def worker_imports(cfg: EvalConfig) -> tuple[str, ...]:
     """The modules a worker imports before it runs ``cfg``'s episodes: every
     ``--import`` of this process (:func:`torchprobe.registry.imported_plugins`),
-    and the module that defines ``cfg.loop.predictor`` where that is a plug-in
-    imported another way (not for a class defined in ``__main__``)."""
+    and the modules that define the predictors run (``cfg.predictors``, else
+    ``cfg.loop.predictor``) where they are plug-ins imported another way (not for
+    a class defined in ``__main__``)."""
     from ..registry import imported_plugins, plugin_spec_of
 
     specs = list(imported_plugins())
     predictors = sys.modules.get("torchprobe.predictors")
-    cls = predictors.PREDICTORS.get(cfg.loop.predictor) if predictors is not None else None
-    spec = plugin_spec_of(cls) if cls is not None else None
-    if spec is not None and spec not in specs:
-        specs.append(spec)
+    for name in cfg.predictor_names:
+        cls = predictors.PREDICTORS.get(name) if predictors is not None else None
+        spec = plugin_spec_of(cls) if cls is not None else None
+        if spec is not None and spec not in specs:
+            specs.append(spec)
     return tuple(specs)
 
 
 def make_chunks(cfg: EvalConfig, done: set) -> list[Chunk]:
-    """The episodes not in ``done`` as chunks of at most ``cfg.batch_size`` seeds of
-    one planner; seed block by seed block, planners in ``cfg.planners`` order; each
-    carries :func:`worker_imports`."""
+    """The episodes not in ``done`` (keys as :meth:`EvalConfig.episode_key`) as chunks
+    of at most ``cfg.batch_size`` seeds of one arm; seed block by seed block, arms
+    in ``cfg.arms`` order; each carries :func:`worker_imports`."""
     imports = worker_imports(cfg)
-    pending = {p: [s for s in cfg.seeds if (p, cfg.scene, s) not in done] for p in cfg.planners}
-    per_planner = {p: [tuple(seeds[i:i + cfg.batch_size]) for i in range(0, len(seeds), cfg.batch_size)]
-                   for p, seeds in pending.items()}
+    arms = cfg.arms
+    pending = [[s for s in cfg.seeds if cfg.episode_key(a.planner, a.predictor, cfg.scene, s) not in done]
+               for a in arms]
+    per_arm = [[tuple(seeds[i:i + cfg.batch_size]) for i in range(0, len(seeds), cfg.batch_size)]
+               for seeds in pending]
     out = []
-    for k in range(max((len(v) for v in per_planner.values()), default=0)):
-        for p in cfg.planners:
-            if k < len(per_planner[p]):
-                out.append(Chunk(cfg.scene, cfg.planner_config(p), cfg.loop, per_planner[p][k], cfg.max_steps,
-                                 imports))
+    for k in range(max((len(v) for v in per_arm), default=0)):
+        for a, blocks in zip(arms, per_arm):
+            if k < len(blocks):
+                out.append(Chunk(cfg.scene, cfg.planner_config(a.planner), cfg.loop_config(a.predictor), blocks[k],
+                                 cfg.max_steps, imports, by_predictor=bool(cfg.predictors)))
     return out
 
 
@@ -172,7 +244,7 @@ class ChunkFailed(RuntimeError):
     """A chunk raised in its worker (or the worker died)."""
 
     def __init__(self, chunk: Chunk, error: BaseException):
-        super().__init__(f"planner {chunk.planner}, seeds {chunk.seeds[0]}-{chunk.seeds[-1]}: "
+        super().__init__(f"{chunk.what}, seeds {chunk.seeds[0]}-{chunk.seeds[-1]}: "
                          f"{type(error).__name__}: {error}")
         self.chunk, self.error = chunk, error
 
@@ -352,8 +424,11 @@ class _SigintGuard:
 
 def default_folder(cfg: EvalConfig, runs_root: str | Path = "runs") -> Path:
     """A fresh ``runs_root/<scene>__<planners>__<first_seed>__<YYYYmmdd-HHMMSS>``
-    (``<name>__<time>`` when ``cfg.name`` is set; ``-2``, ``-3``... if taken)."""
+    (``<scene>__<planners>__<predictors>__...`` with ``predictors``;
+    ``<name>__<time>`` when ``cfg.name`` is set; ``-2``, ``-3``... if taken)."""
     planners = "+".join(cfg.planners)
+    if cfg.predictors:
+        planners += "__" + "+".join(re.sub(r"[^A-Za-z0-9_+-]", "", p) for p in cfg.predictors)
     if len(planners) > 40:
         planners = "multi"
     scene = re.sub(r"[^A-Za-z0-9_+-]", "", cfg.scene)  # "A.1" -> "A1", as `torchprobe run` names it
@@ -412,7 +487,8 @@ def prepare_folder(cfg: EvalConfig, folder: Path, resume: bool = True) -> None:
             raise ConfigError(f"{saved_path} cannot be loaded with this version of torchprobe ({e}); "
                               f"start a new run folder") from None
         diff = config_differences(saved, cfg)
-        diff += [(k, "absent (written by an older torchprobe)", v) for k, v in fields_absent(raw, cfg)]
+        absent = [(k, "absent (written by an older torchprobe)", v) for k, v in fields_absent(raw, cfg)]
+        diff = [d for d in diff if d[0] not in {k for k, _, _ in absent}] + absent  # each field once
         if diff:
             lines = "\n".join(f"  {k}: saved {a!r}, now {b!r}" for k, a, b in diff)
             raise ConfigError(f"run folder {folder} was started with a different config, so its results "
@@ -455,10 +531,15 @@ def check_runnable(cfg: EvalConfig) -> None:
     """Fail early, in this process, on a scene or predictor that does not exist
     (the config loader accepts any name: scenes may be registered later). A
     predictor not registered is looked up among the entry points of
-    ``torchprobe.predictors`` (:func:`~torchprobe.predictors.find_predictor`)."""
+    ``torchprobe.predictors`` (:func:`~torchprobe.predictors.find_predictor`).
+    With ``predictors`` those are checked (``loop.predictor`` does not run)."""
     from ..run_command import check_predictor
 
-    check_predictor(cfg.loop.predictor)
+    if cfg.predictors:
+        for i, name in enumerate(cfg.predictors):
+            check_predictor(name, f"config.predictors[{i}]")
+    else:
+        check_predictor(cfg.loop.predictor)
     from ..envs.registration import LANE_CHANGE_SCENE_IDS
 
     if cfg.scene in LANE_CHANGE_SCENE_IDS:  # a built-in preset: no need to build one (highway-env import)
@@ -508,16 +589,27 @@ def format_timing(t: dict, episodes_run: int, episodes_skipped: int) -> str:
             f"({t['worker_s_per_episode'] or 0:.2f} s/episode): {parts}, other {t['other_s']:.1f} s")
 
 
+def reference_arm(cfg: EvalConfig, present: Sequence[str]) -> str:
+    """The arm every other is tested against: probing's (with the first listed
+    predictor among ``present``), else the first present arm."""
+    probing = [a.label for a in cfg.arms if a.planner == "probing" and a.label in present]
+    return probing[0] if probing else present[0]
+
+
 def build_table(cfg: EvalConfig, rows: list[dict]):
-    """``evaluation.table.summarize`` of the rows with the config's metric set."""
+    """``evaluation.table.summarize`` of the rows with the config's metric set, one
+    column per arm (rows relabelled :meth:`EvalConfig.row_label`; the planner
+    itself unless predictors are compared), tests against :func:`reference_arm`."""
     from .table import INTERSECTION_METRICS, LANE_CHANGE_METRICS, summarize
 
     metrics = LANE_CHANGE_METRICS if cfg.metrics == "lane_change" else INTERSECTION_METRICS
-    present = [p for p in cfg.planners if any(r["planner"] == p for r in rows)]
+    if cfg.compares_predictors:
+        rows = [dict(r, planner=cfg.row_label(r)) for r in rows]
+    labels = {str(r["planner"]) for r in rows}
+    present = [a.label for a in cfg.arms if a.label in labels]
     if not present:
         return None
-    reference = "probing" if "probing" in present else present[0]
-    return summarize(rows, metrics, planners=present, reference=reference)
+    return summarize(rows, metrics, planners=present, reference=reference_arm(cfg, present))
 
 
 @dataclass
@@ -525,7 +617,7 @@ class EvalOutcome:
     """What :func:`run_evaluation` did.
 
     folder: the run folder. rows: every stored episode of the work list
-    (``to_dict()`` dicts), ordered by planner (config order) then seed.
+    (``to_dict()`` dicts), ordered by arm (config order) then seed.
     table: the ``EvalTable`` (None when there are no rows). timing:
     :func:`timing_summary`. episodes_run: episodes computed in this call;
     episodes_skipped: found in the store.
@@ -559,6 +651,7 @@ def _write_tables(cfg: EvalConfig, folder: Path, rows: list[dict], timing: dict,
     with phases("tables"):
         table = build_table(cfg, rows)
         summary = dict(name=cfg.name, folder=str(folder), scene=cfg.scene, planners=list(cfg.planners),
+                       predictors=list(cfg.predictor_names), arms=[a.label for a in cfg.arms],
                        seeds=[cfg.first_seed, cfg.first_seed + cfg.episodes - 1],
                        episodes=dict(total=total, stored=len(rows), run_this_session=run, skipped=skipped),
                        timing=timing, table=table.to_dict() if table is not None else None)
@@ -605,8 +698,8 @@ def run_evaluation(cfg: EvalConfig, out_dir: str | Path | None = None, resume: b
         check_runnable(cfg)
     prepare_folder(cfg, folder, resume)
     with folder_lock(folder):
-        store = ResultStore(folder / "results.jsonl")
-        wanted = {(p, cfg.scene, s) for p in cfg.planners for s in cfg.seeds}
+        store = open_store(cfg, folder / "results.jsonl")
+        wanted = {cfg.episode_key(a.planner, a.predictor, cfg.scene, s) for a in cfg.arms for s in cfg.seeds}
         done = store.done_keys() & wanted
         chunks = make_chunks(cfg, done)
         if chunks and not fresh:
@@ -617,8 +710,9 @@ def run_evaluation(cfg: EvalConfig, out_dir: str | Path | None = None, resume: b
                   file=sys.stderr, flush=True)
         run = _run_chunks(cfg, chunks, store, folder, skipped, total, progress)
         order = {p: i for i, p in enumerate(cfg.planners)}
-        rows = sorted((r for r in store.load() if episode_key(r) in wanted),
-                      key=lambda r: (order[r["planner"]], r["seed"]))
+        pred_order = {p: i for i, p in enumerate(cfg.predictors)}  # (): one predictor, by planner alone
+        rows = sorted((r for r in store.load() if cfg.row_key(r) in wanted),
+                      key=lambda r: (order[r["planner"]], pred_order.get(r.get("predictor"), 0), r["seed"]))
         timing = timing_summary(rows, time.perf_counter() - t0)
         table = _write_outputs(cfg, folder, rows, timing, run, skipped, total, progress)
     return EvalOutcome(folder=folder, rows=rows, table=table, timing=timing, episodes_run=run,
@@ -642,7 +736,7 @@ def _run_chunks(cfg: EvalConfig, chunks: list[Chunk], store: ResultStore, folder
 
     def store_chunk(chunk: Chunk, rows: list[dict]) -> None:
         nonlocal ran
-        got = sorted(episode_key(r) for r in rows)
+        got = sorted(row_key(r, chunk.by_predictor) for r in rows)
         if got != sorted(chunk.keys()):  # a worker bug must not corrupt the store silently
             raise RuntimeError(f"worker returned episodes {got}, expected {sorted(chunk.keys())}")
         try:
@@ -682,7 +776,7 @@ def _run_chunks(cfg: EvalConfig, chunks: list[Chunk], store: ResultStore, folder
             from ..cli import add_note, user_error_message
 
             if user_error_message(e.error) is not None:  # e.g. a damaged checkpoint: the worker's error as is
-                add_note(e.error, f"evaluation stopped (planner {e.chunk.planner}, seeds {e.chunk.seeds[0]}-"
+                add_note(e.error, f"evaluation stopped ({e.chunk.what}, seeds {e.chunk.seeds[0]}-"
                                   f"{e.chunk.seeds[-1]}): {skipped + ran} of {total} episodes are saved in "
                                   f"{folder}; run the same command again to resume")
                 raise e.error from e.error.__cause__  # (in a pool: the worker's traceback)

@@ -1,7 +1,9 @@
 """What an evaluation leaves besides its tables: a TensorBoard dashboard of every
-episode, a bar chart of the metrics with their intervals, and a few episodes
-re-run with recording and rendering (trajectory plots, Fig. 2 / Fig. 4 figures,
-GIFs) so that the numbers can be looked at.
+episode (one sub-run per arm: the planner, or ``planner/predictor`` when
+predictors are compared), a bar chart of the metrics with their intervals, the
+success-by-time-limit curves (Kaplan–Meier, :mod:`.survival`), and a few
+episodes re-run with recording and rendering (trajectory plots, Fig. 2 / Fig. 4
+figures, GIFs) so that the numbers can be looked at.
 
 Re-running is exact: an episode depends on its seed and configs only, so the
 recorded episode is the one in the table (tests/runner checks determinism).
@@ -11,11 +13,16 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..config import to_dict
+from . import survival
 from .config import EvalConfig
+
+#: The event time of the success curves, per metric set: (row key, axis label).
+EVENT_TIME = {"lane_change": ("time_to_merge", "time to merge (s)"),
+              "intersection": ("time_to_cross", "time to cross (s)")}
 
 
 def sample_episodes(cfg: EvalConfig, progress: bool = False) -> list:
-    """The first ``cfg.video_episodes`` seeds of each planner, re-run recorded and
+    """The first ``cfg.video_episodes`` seeds of each arm, re-run recorded and
     rendered (``progress``: a bar on stderr over their steps)."""
     from ..run_command import StepProgress, run_batch
 
@@ -23,12 +30,30 @@ def sample_episodes(cfg: EvalConfig, progress: bool = False) -> list:
     out: list = []
     if not seeds:
         return out
-    with StepProgress(len(seeds) * len(cfg.planners), f"eval {cfg.scene} sample episodes",
-                      enabled=progress) as bar:
-        for p in cfg.planners:
-            out.extend(run_batch(cfg.scene, cfg.planner_config(p), list(seeds), cfg.loop, max_steps=cfg.max_steps,
-                                 record=True, render=True, progress=bar))
+    arms = cfg.arms
+    with StepProgress(len(seeds) * len(arms), f"eval {cfg.scene} sample episodes", enabled=progress) as bar:
+        for a in arms:
+            out.extend(run_batch(cfg.scene, cfg.planner_config(a.planner), list(seeds), cfg.loop_config(a.predictor),
+                                 max_steps=cfg.max_steps, record=True, render=True, progress=bar))
     return out
+
+
+def success_curves(cfg: EvalConfig, rows: list[dict]) -> dict:
+    """{arm label: :class:`survival.KaplanMeier`} of the time to merge / cross,
+    arms in config order (those with rows)."""
+    key, _ = EVENT_TIME[cfg.metrics]
+    present = {cfg.row_label(r) for r in rows}
+    return survival.curves(rows, key, label_of=cfg.row_label,
+                           labels=[a.label for a in cfg.arms if a.label in present])
+
+
+def _log_figure(log_dir: Path, tag: str, fig) -> None:
+    """``fig`` as ``tag`` in the dashboard's root run (an event file of its own
+    beside write_dashboard's: TensorBoard reads every file of a run folder)."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    with SummaryWriter(log_dir=str(log_dir)) as w:
+        w.add_figure(tag, fig, 0, close=False)
 
 
 def write_eval_report(cfg: EvalConfig, folder: Path, rows: list[dict], table, phases=None) -> list[Path]:
@@ -41,17 +66,19 @@ def write_eval_report(cfg: EvalConfig, folder: Path, rows: list[dict], table, ph
     from ..runner.metrics import result_from_dict
 
     phases = phases if phases is not None else Phases("torchprobe eval", enabled=False)
-    n_samples = len(cfg.seeds[: cfg.video_episodes]) * len(cfg.planners)
+    n_samples = len(cfg.seeds[: cfg.video_episodes]) * len(cfg.arms)
     with phases(f"sample episodes ({n_samples} re-run recorded and rendered)", own_output=True):
         samples = sample_episodes(cfg, progress=phases.enabled)
-    sampled = {(r.planner, r.seed) for r in samples}
+    sampled = {(r.planner, r.predictor, r.seed) for r in samples}
     # the stored line of a sampled episode is replaced by its recorded twin (same numbers, plus trajectories)
-    results = [result_from_dict(d) for d in rows if (d["planner"], d["seed"]) not in sampled] + samples
+    results = [result_from_dict(d) for d in rows
+               if (d["planner"], d.get("predictor"), d["seed"]) not in sampled] + samples
     records = table.records() if table is not None else None
-    configs = {p: to_dict(cfg.planner_config(p)) for p in cfg.planners}
+    configs = {a.label: to_dict(cfg.planner_config(a.planner)) for a in cfg.arms}
+    labels = [cfg.row_label(r) for r in results]
     videos = f", {len(samples)} video{'s' * (len(samples) != 1)}" if samples else ""
     with phases(f"dashboard ({len(results)} episode{'s' * (len(results) != 1)}{videos})"):
-        dash = write_dashboard(folder / "tensorboard", results, config=configs, table_rows=records)
+        dash = write_dashboard(folder / "tensorboard", results, config=configs, table_rows=records, labels=labels)
     files: list[Path] = list(dash.gifs) + list(dash.mp4s)
     missing = None
     with phases("figures"):
@@ -60,8 +87,13 @@ def write_eval_report(cfg: EvalConfig, folder: Path, rows: list[dict], table, ph
 
             if records:
                 files.append(figures.save(figures.metric_bars(records), folder / "figures" / "metrics.png"))
+            curves = success_curves(cfg, rows)
+            if any(km.n for km in curves.values()):
+                fig = figures.success_curve(curves, xlabel=EVENT_TIME[cfg.metrics][1], marks=survival.SUCCESS_BY_S)
+                _log_figure(folder / "tensorboard", "eval/success_curve", fig)
+                files.append(figures.save(fig, folder / "figures" / "success_curve.png"))
             for r in samples:
-                stem = f"{r.planner}_seed{r.seed}"
+                stem = f"{cfg.row_label(r).replace('/', '_')}_seed{r.seed}"
                 files.append(figures.save(figures.trajectory_plot(r), folder / "figures" / f"trajectory_{stem}.png"))
                 files.append(figures.save(figures.risk_figure(r), folder / "figures" / f"risk_{stem}.png"))
                 files.append(figures.save(figures.phi2_figure(r), folder / "figures" / f"phi2_{stem}.png"))

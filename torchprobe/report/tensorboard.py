@@ -37,7 +37,7 @@ phi2 safety, phi3 path weight):
   :data:`DASHBOARD_URL`): per recorded episode its per-step curves, every
   planner's line in one chart.
 
-Vehicles are numbered from 1, trailing first, as in the figures and the README.
+Vehicles are numbered from 1, trailing first, as in the figures and the docs.
 
 Figures and images need the ``plots`` extra; without it they are skipped
 (listed in ``DashboardFiles.notes``) and the scalars / histograms are still written.
@@ -353,8 +353,8 @@ def _hparams(results: Sequence, planner: str, all_cfgs: dict) -> dict:
     pc = found.get(planner)
     # numbers only if every planner has them: the hparams table needs one key set
     if pc is not None and all(v is not None for v in found.values()):
-        if pc.name != planner:  # one config for all planners: the name decides the effective weights
-            pc = dataclasses.replace(pc, name=planner)
+        if pc.name != str(results[0].planner):  # one config for all: the name decides the effective weights
+            pc = dataclasses.replace(pc, name=str(results[0].planner))
         obj = pc.effective_objective()
         hp.update(alpha1=obj.alpha1, alpha2=obj.alpha2, alpha3=obj.alpha3, horizon=obj.horizon,
                   iterations=pc.iterations, lr=pc.lr, guesses=len(pc.guesses))
@@ -389,7 +389,8 @@ def _table_markdown(rows: Sequence[Mapping]) -> str:
 def write_dashboard(log_dir: Union[str, Path], results: Sequence, config: Any = None,
                     table_rows: Optional[Sequence[Mapping]] = None, videos: bool = True,
                     max_detailed: Optional[int] = 10, hist_every: Optional[int] = None, fps: float = 10.0,
-                    video_scale: float = 0.5, annotate: bool = True) -> DashboardFiles:
+                    video_scale: float = 0.5, annotate: bool = True,
+                    labels: Optional[Sequence[str]] = None) -> DashboardFiles:
     """Write the dashboard of ``results`` (EpisodeResults of one or more planners).
 
     Args:
@@ -413,6 +414,8 @@ def write_dashboard(log_dir: Union[str, Path], results: Sequence, config: Any = 
         annotate: also write ``<episode>_annotated.gif``, each frame above a
             panel of the predictions, the plan and the belief
             (:mod:`torchprobe.report.annotate`), and log that one.
+        labels: per result, the sub-run it goes in (default: its planner), e.g.
+            ``planner/predictor`` arms; ``config`` may then be given per label.
     """
     from torch.utils.tensorboard import SummaryWriter
 
@@ -427,8 +430,8 @@ def write_dashboard(log_dir: Union[str, Path], results: Sequence, config: Any = 
     if why:
         files.notes.append(why)
     groups: dict[str, list] = {}
-    for r in results:
-        groups.setdefault(str(r.planner), []).append(r)
+    for r, lab in zip(results, labels if labels is not None else [str(r.planner) for r in results], strict=True):
+        groups.setdefault(str(lab), []).append(r)
     cfgs = _per_planner(config, list(groups)) if config is not None else {p: None for p in groups}
     domain = {"planner": list(groups), "predictor": sorted({",".join(sorted({str(r.predictor) for r in g}))
                                                             for g in groups.values()}),
