@@ -20,7 +20,7 @@ from torchprobe.config import ConfigError, to_dict
 from torchprobe.evaluation.cli import add_eval_command
 from torchprobe.evaluation.cli import main as eval_main
 from torchprobe.evaluation.config import load_eval_config
-from torchprobe.evaluation.evaluate import (ArmStore, default_folder, make_chunks, run_evaluation, strip_timing,
+from torchprobe.evaluation.evaluate import (default_folder, make_chunks, open_store, run_evaluation, strip_timing,
                                             timing_summary)
 from torchprobe.evaluation.store import ResultStore, StoreWarning, episode_key
 
@@ -195,7 +195,10 @@ def test_arms_resume_by_planner_predictor_and_seed(arms_run, tmp_path):
 
 
 def test_arm_store_keeps_predictors_apart_and_drops_true_duplicates(tmp_path):
-    store = ArmStore(tmp_path / "results.jsonl")
+    def arms(path):  # the store of a run that compares predictors
+        return open_store(load_eval_config(None, ["predictors=[a, b]"]), path)
+
+    store = arms(tmp_path / "results.jsonl")
     rows = [dict(planner="probing", predictor=q, scene="MC", seed=0) for q in ("a", "b")]
     store.append(rows + rows[:1])
     with pytest.warns(StoreWarning, match=r"1 duplicate.*'probing', 'a', 'MC', 0"):
@@ -206,7 +209,7 @@ def test_arm_store_keeps_predictors_apart_and_drops_true_duplicates(tmp_path):
         assert store.load() == rows
     assert any("truncated" in str(w.message) for w in got)
     assert store.path.read_bytes().endswith(b"\n")
-    assert ArmStore(tmp_path / "absent.jsonl").load() == []
+    assert arms(tmp_path / "absent.jsonl").load() == []
 
 
 def test_predictors_config_checks_and_chunks(tmp_path):

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
+import functools
 import json
 import math
 import multiprocessing
@@ -51,7 +52,6 @@ import signal
 import sys
 import threading
 import time
-import warnings
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,7 +62,7 @@ import yaml
 from ..config import ConfigError, PlannerConfig, read_yaml_file, to_dict
 from ..runner.config import LoopConfig
 from .config import EXECUTION_FIELDS, EvalConfig, config_differences, fields_absent, load_eval_config
-from .store import ResultStore, StoreWarning, _parse, episode_key
+from .store import ResultStore, episode_key
 
 #: Row fields that depend on the machine and the batching, not on the episode.
 TIMING_FIELDS = ("planner_ms", "wall_s", "batch_id", "timing")
@@ -88,47 +88,9 @@ def row_key(row: dict, by_predictor: bool = False) -> tuple:
     return episode_key(row)
 
 
-class ArmStore(ResultStore):
-    """A :class:`ResultStore` whose episodes are told apart by (planner, predictor,
-    scene, seed): one planner's episodes of one seed with two predictors are two
-    episodes here, where ResultStore's own duplicate check (planner, scene, seed)
-    would keep only the first. Loading still repairs a torn last line (ResultStore's
-    load, its duplicate warning silenced), then re-reads the rows and drops true
-    duplicates of this key, with a :class:`StoreWarning`."""
-
-    def load(self, repair: bool = True) -> list[dict]:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=r".*duplicate episode", category=StoreWarning)
-            super().load(repair)  # validates every line; truncates a torn last one (with its warning)
-        try:
-            data = self.path.read_bytes()
-        except FileNotFoundError:
-            return []
-        seen: set = set()
-        out, dupes = [], []
-        for raw in data.split(b"\n")[:-1]:  # after the last newline: nothing, or (repair=False) a torn line
-            row, err = _parse(raw)
-            if err is not None:  # only a damaged last line gets here (load raised on any other)
-                continue
-            k = row_key(row, True)
-            if k in seen:
-                dupes.append(k)
-                continue
-            seen.add(k)
-            out.append(row)
-        if dupes:
-            warnings.warn(f"{self.path}: {len(dupes)} duplicate episode(s) ignored (the first line of each is "
-                          f"kept), e.g. {dupes[0]}", StoreWarning, stacklevel=2)
-        return out
-
-    def done_keys(self) -> set:
-        """The (planner, predictor, scene, seed) keys of the stored episodes."""
-        return {row_key(r, True) for r in self.load()}
-
-
 def open_store(cfg: EvalConfig, path: Path) -> ResultStore:
     """The run folder's store: keyed as :meth:`EvalConfig.episode_key` keys it."""
-    return ArmStore(path) if cfg.predictors else ResultStore(path)
+    return ResultStore(path, key=functools.partial(row_key, by_predictor=True) if cfg.predictors else None)
 
 
 @dataclass(frozen=True)

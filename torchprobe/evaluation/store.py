@@ -25,7 +25,7 @@ import json
 import os
 import warnings
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable, Optional
 
 EpisodeKey = tuple  # (planner: str, scene: str, seed: int)
 
@@ -60,8 +60,11 @@ class ResultStore:
     line appended before the last ``append`` returned.
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, key: Optional[Callable[[dict], tuple]] = None):
+        """``key``: what tells two episodes apart (default :func:`episode_key`:
+        planner, scene, seed); a row whose key is stored already is a duplicate."""
         self.path = Path(path)
+        self.key = key or episode_key
 
     # ------------------------------------------------------------------ writing
 
@@ -165,11 +168,11 @@ class ResultStore:
                 warnings.warn(f"{self.path}: dropped a truncated/corrupt last line, {bad_last}; the episode "
                               f"it held will be run again", StoreWarning, stacklevel=2)
                 self._truncate(good_end)
-        return _dedupe(rows, self.path)
+        return _dedupe(rows, self.path, self.key)
 
-    def done_keys(self) -> set[EpisodeKey]:
-        """The (planner, scene, seed) keys of the stored episodes."""
-        return {episode_key(r) for r in self.load()}
+    def done_keys(self) -> set:
+        """The keys (``key``; default planner, scene, seed) of the stored episodes."""
+        return {self.key(r) for r in self.load()}
 
     def _truncate(self, size: int) -> None:
         # truncating to the end of the last good line is a single metadata update:
@@ -204,11 +207,11 @@ def _parse(raw: bytes) -> tuple[dict | None, str | None]:
     return row, None
 
 
-def _dedupe(rows: list[dict], path: Path) -> list[dict]:
+def _dedupe(rows: list[dict], path: Path, key: Callable[[dict], tuple]) -> list[dict]:
     seen: set = set()
     out, dupes = [], []
     for r in rows:
-        k = episode_key(r)
+        k = key(r)
         if k in seen:
             dupes.append(k)
             continue
