@@ -401,7 +401,12 @@ def test_sigint_stops_the_pool_cleanly_with_a_resume_command(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 130, err[-3000:]
     assert "Resume with:" in err and f"--run-dir {folder}" in err
-    assert multiprocessing.active_children() == []  # the pool's workers were stopped
+    # the pool's workers were stopped: a worker the pool was still starting sees the
+    # shutdown once its imports finish, so allow it that long to go
+    deadline = time.monotonic() + 30
+    while multiprocessing.active_children() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert multiprocessing.active_children() == []
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a clean file: no torn line to repair
         rows = ResultStore(results).load()

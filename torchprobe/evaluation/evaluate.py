@@ -299,11 +299,15 @@ class PoolBackend:
         # a worker the pool started after the first look (it starts them as chunks
         # are queued) would otherwise linger until it has imported torch and seen
         # the shutdown (found: the SIGINT test saw one still alive, now and then)
-        late = [p for p in (getattr(self._pool, "_processes", None) or {}).values() if p not in procs]
-        for p in late:
-            with contextlib.suppress(Exception):
-                p.terminate()
-        for p in procs + late:
+        for _ in range(3):  # until no new worker turns up
+            late = [p for p in (getattr(self._pool, "_processes", None) or {}).values() if p not in procs]
+            if not late:
+                break
+            for p in late:
+                with contextlib.suppress(Exception):
+                    p.terminate()
+            procs += late
+        for p in procs:
             with contextlib.suppress(Exception):
                 p.join(timeout=5)
 
