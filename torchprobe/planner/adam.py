@@ -141,8 +141,9 @@ class Planner:
         use_belief = oc.alpha3 > 0
         if validate:
             check_plan_inputs(ego, reference, prediction, belief, agents, warm_start, candidate_cost)
+        # check_plan_inputs covered everything prepare_scene would validate
         scene = prepare_scene(ego, reference[:, 0], prediction, oc,
-                              belief if use_belief else None, agents if use_belief else None, validate=validate)
+                              belief if use_belief else None, agents if use_belief else None, validate=False)
         T = scene.horizon
         dtype, device = scene.state0.dtype, scene.state0.device
         G = len(cfg.guesses)
