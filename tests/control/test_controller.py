@@ -277,7 +277,7 @@ def test_a_returning_agent_gets_its_belief_back():
     ctrl = ProbingController(FAST, num_agents=2, raise_errors=True)
     env.step(ctrl.act(env))
     agent = ctrl.last.agents[0]
-    saved = ctrl._belief.particles[0, 0].clone()
+    saved = ctrl.belief.particles[0, 0].clone()
     # make it the farthest vehicle for one step (moved far ahead), then bring it back
     home = agent.position.copy()
     agent.position = home + np.array([500.0, 0.0])
@@ -289,7 +289,7 @@ def test_a_returning_agent_gets_its_belief_back():
     ctrl.act(env)
     i = [k for k, v in enumerate(ctrl.last.agents) if v is agent]
     assert i, "the agent is back among the nearest"
-    torch.testing.assert_close(ctrl._belief.particles[0, i[0]], saved)
+    torch.testing.assert_close(ctrl.belief.particles[0, i[0]], saved)
 
 
 def test_spawned_and_removed_vehicles_in_the_intersection():

@@ -18,6 +18,9 @@ working reward for the roundabout)::
         obs, reward, terminated, truncated, info = env.step(ctrl.act(env))
         done = terminated or truncated
     print(ctrl.last.progress, ctrl.last.agent_phi())    # metres along the route; (vehicle, φ̂) per agent
+
+or, as a gymnasium wrapper (:class:`ProbingWrapper`: ``step()`` plans and acts,
+``step(action)`` acts and plans in shadow mode, ``info["torchprobe"]`` reports).
 """
 from .config import ControllerConfig
 from .controller import (ControlStep, ProbingController, action_from_controls, assign_slots, braking_action,
@@ -25,8 +28,9 @@ from .controller import (ControlStep, ProbingController, action_from_controls, a
 from .road import RouteTracker, planned_roads, route_reference_candidates, speed_cap
 from .stock import (CONTROL_FREQUENCIES, FIXED_IDS, ContinuousRewardMixin, ContinuousRoundaboutEnv, make_stock_env,
                     register_stock_envs, stock_config)
+from .wrapper import ProbingWrapper
 
 __all__ = ["CONTROL_FREQUENCIES", "ContinuousRewardMixin", "ContinuousRoundaboutEnv", "ControlStep",
-           "ControllerConfig", "FIXED_IDS", "ProbingController", "RouteTracker", "action_from_controls",
+           "ControllerConfig", "FIXED_IDS", "ProbingController", "ProbingWrapper", "RouteTracker", "action_from_controls",
            "assign_slots", "braking_action", "continuous_action_type", "control_period", "make_stock_env",
            "planned_roads", "register_stock_envs", "route_reference_candidates", "speed_cap", "stock_config"]

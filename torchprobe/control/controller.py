@@ -8,6 +8,10 @@ Each ``act(env)`` (10 Hz)::
     route --RouteTracker--> reference candidates along the lanes (go / slow / stop)
     Planner.plan (warm start) --(a, ω)--> action_from_controls --> [-1, 1]² action
 
+Prediction, belief update and plan are the closed loop's own code
+(:class:`~torchprobe.runner.pipeline.PlanningPipeline`, one row here); this module
+adds the agent slots, the route and the action mapping.
+
 It reads the env's own state (``env.unwrapped.road`` and ``.vehicle``), never
 its observation, so it works under any observation config. Agents: every vehicle
 but the ego keeps its history (up to ``track_capacity`` of them, nearest first),
@@ -51,16 +55,15 @@ from typing import Any, Callable, Optional
 import numpy as np
 import torch
 
-from ..belief import posterior_mean_cov
 from ..config import ConfigError, PlannerConfig, from_dict, to_dict
 from ..envs.observe import HistoryBuffer, observe, vehicle_state
-from ..planner import Planner, PlanResult, braking_plan, shift_controls
+from ..planner import Planner, PlanResult
 from ..predictors import Predictor, make_predictor
-from ..runner.belief_update import (agent_reference, belief_mode_probs, belief_observer, executed_ego_path,
-                                    initial_belief, intended_ego_path, update_belief)
+from ..runner.belief_update import initial_belief
 from ..runner.closed_loop import to_observation
+from ..runner.pipeline import PlanningPipeline, RowState
 from ..runner.reference import ReferenceConfig, candidate_costs
-from ..types import EgoState, GaussianMixture, ParticleBelief
+from ..types import GaussianMixture, ParticleBelief
 from .config import ControllerConfig
 from .road import RouteTracker, route_reference_candidates
 
@@ -299,7 +302,7 @@ class ProbingController:
             cfg = dataclasses.replace(cfg, objective=dataclasses.replace(
                 cfg.objective, utility=dataclasses.replace(cfg.objective.utility, frame="reference")))
         self.planner_cfg = cfg
-        self.planner = Planner(cfg)
+        planner = Planner(cfg)
         self.objective = cfg.effective_objective()
         T, dt = self.objective.horizon, self.objective.dt
         self.dtype = torch.float64 if base.dtype == "float64" else torch.float32
@@ -309,16 +312,33 @@ class ProbingController:
         if self.predictor.horizon != T or abs(self.predictor.dt - dt) > 1e-9:
             raise ConfigError(f"predictor: horizon {self.predictor.horizon} / dt {self.predictor.dt} do not match "
                               f"the planner's {T} / {dt}")
-        self.observer: Optional[Predictor] = belief_observer(base.belief, T, dt)  # as in the closed loop
-        self._belief_probs = base.mode_probs == "belief" or (base.mode_probs == "auto" and cfg.name != "cc_mpc")
+        # predict -> belief -> plan: the closed loop's own pipeline, on one row
+        self.pipeline = PlanningPipeline(planner, self.predictor, base.belief, base.mode_probs,
+                                         dtype=self.dtype, device=self.device)
+        self.observer: Optional[Predictor] = self.pipeline.observer
         self._ref_cfg = ReferenceConfig(progress_weight=base.progress_weight, switch_cost=base.switch_cost)
-        self._fallback_decel = min(abs(cfg.fallback_decel), -cfg.accel_bounds[0])
+        self._fallback_decel = self.pipeline.fallback_decel
         self._road = None
+        self.rows: Optional[RowState] = None
         self.last: Optional[ControlStep] = None
         self.route: Optional[RouteTracker] = None
         self._warned: set = set()
 
     # ------------------------------------------------------------------ episode
+
+    @property
+    def planner(self) -> Planner:
+        """The planner the pipeline calls (assignable: a replacement takes over at the next ``act``)."""
+        return self.pipeline.planner
+
+    @planner.setter
+    def planner(self, planner: Planner) -> None:
+        self.pipeline.planner = planner
+
+    @property
+    def belief(self) -> Optional[ParticleBelief]:
+        """The belief over the N agent slots' φ, particles (1, N, M, D) (None before ``reset``)."""
+        return None if self.rows is None else self.rows.belief
 
     @property
     def last_fallback(self) -> Optional[str]:
@@ -352,16 +372,10 @@ class ProbingController:
         if destination is not None and len(self.route.roads) == 1 and u.vehicle.lane_index[1] != destination:
             self._warn("route", f"no route from {u.vehicle.lane_index} to {destination!r}: following the lanes")
         self._gen = torch.Generator(device=self.device).manual_seed(int(c.seed if seed is None else seed))
-        kw = dict(dtype=self.dtype, device=self.device)
         self._slots: list = [None] * N
-        self._belief = initial_belief(c.belief, N, [self._gen], **kw)
         self._stash: dict[int, tuple] = {}
-        self._pred_fresh = self.predictor.init_state(1, N, self.device, self.dtype)
-        self._pred_state = self._pred_fresh
-        self._obs_fresh = None if self.observer is None else self.observer.init_state(1, N, self.device, self.dtype)
-        self._obs_state = self._obs_fresh
-        self._prev_pred = self._prev_obs_pred = self._prev_agents = self._prev_path = None
-        self._warm = self._chosen = None
+        self.rows = self.pipeline.initial_state(N, [self._gen])
+        self._pred_fresh, self._obs_fresh = self.rows.pred_state, self.rows.obs_state  # a new slot's states
         self.last = None
 
     # ------------------------------------------------------------------ one step
@@ -385,7 +399,7 @@ class ProbingController:
             self.last = ControlStep(action=action, controls=np.array([-self._fallback_decel, 0.0]), fell_back=True,
                                     fallback_reason=reason, agents=list(self._slots),
                                     progress=self.route.progress if self.route is not None else 0.0)
-            self._warm = self._prev_pred = self._prev_path = None  # start afresh: nothing was planned
+            self.rows.forget_plan()  # start afresh: nothing was planned
             return action
 
     __call__ = act
@@ -424,22 +438,12 @@ class ProbingController:
         self._slots = slots  # only now: an exception before leaves slots and belief rows matching
         tick = self._lap(timing, "observe", tick)
 
-        out = self.predictor(obs, self._pred_state)
-        seen_by = out if self.observer is None else self.observer(obs, self._obs_state)
+        rows, pipe = self.rows, self.pipeline
+        pred = pipe.predict(rows, obs)
         tick = self._lap(timing, "predict", tick)
-        if self._prev_pred is not None:
-            observed = obs.current[..., :2]
-            seen = obs.agent_mask & obs.history_mask[:, :, -1] & ~changed[None]
-            path = executed_ego_path(self._prev_path, obs.ego[:, :2])
-            before = self._prev_pred if self.observer is None else self._prev_obs_pred
-            self._belief, _ = update_belief(self._belief, before, self._prev_agents, path, observed, seen,
-                                            c.belief, oc, [self._gen], seen_by.mode_log_likelihood,
-                                            seen_by.mode_log_likelihood_mask, vehicle_length=float(u.vehicle.LENGTH),
-                                            vehicle_width=float(u.vehicle.WIDTH))
-        mean, _ = posterior_mean_cov(self._belief)
-        self._pred_state = out.state
-        if self.observer is not None:
-            self._obs_state, self._prev_obs_pred = seen_by.state, seen_by.mixture
+        pipe.update(rows, obs, pred, [self._gen], vehicle_length=float(u.vehicle.LENGTH),
+                    vehicle_width=float(u.vehicle.WIDTH), exclude=changed[None])
+        mean = pipe.belief_mean(rows)
         tick = self._lap(timing, "belief", tick)
 
         # the reference along the route
@@ -455,43 +459,33 @@ class ProbingController:
         reference = torch.as_tensor(ref_np[None], **kw)  # (1, C, T+1, 4)
         lim = getattr(self.route.lane(self.route.k), "speed_limit", None)
         v_bar = desired if desired is not None else (float(lim) if lim is not None else max(float(ego_np[3]), 1.0))
-        agents_ref = agent_reference(obs, v_bar, T, dt)
-        mixture = predicted = out.mixture  # the next update weighs the predictor's own p_k
-        if self._belief_probs:
-            mixture = dataclasses.replace(mixture, probs=belief_mode_probs(
-                self._belief, mixture, agents_ref, intended_ego_path(obs.ego, self._prev_path, T, dt), oc))
-        extra = {}
+        cand_cost = None
         if reference.shape[1] > 1 and (c.progress_weight > 0 or c.switch_cost > 0):
             covered = (reference[:, :, 1:, :2] - reference[:, :, :-1, :2]).norm(dim=-1).sum(-1)  # (1, C)
-            extra["candidate_cost"] = candidate_costs(reference, covered.amax(-1), self._chosen, self._ref_cfg)
+            cand_cost = candidate_costs(reference, covered.amax(-1), rows.chosen, self._ref_cfg)
         tick = self._lap(timing, "reference", tick)
 
-        result: PlanResult = self.planner.plan(EgoState(obs.ego), reference, mixture, self._belief, agents_ref,
-                                               warm_start=self._warm, **extra)
+        step = pipe.plan(rows, obs, pred.out.mixture, reference, v_bar, cand_cost)
         tick = self._lap(timing, "plan", tick)
 
-        d = result.diagnostics
-        controls, states = result.controls.detach(), result.states.detach()
-        reason = "planner: non-finite solve, braking plan" if bool(d.fell_back.any()) else None
-        if not (bool(torch.isfinite(controls).all()) and bool(torch.isfinite(states).all())):
-            controls, states = braking_plan(obs.ego, T, dt, self._fallback_decel)
+        result = step.result
+        reason = None
+        if bool(step.non_finite.any()):
             reason = "non-finite plan, braking"
-        a, w = (float(x) for x in controls[0, 0].cpu().double())
+        elif bool(step.fell_back.any()):
+            reason = "planner: non-finite solve, braking plan"
+        a, w = (float(x) for x in step.controls[0, 0].cpu().double())
         action = action_from_controls(u, a, w)
         if not np.all(np.isfinite(action)):
             action, a, w = braking_action(u, self._fallback_decel), -self._fallback_decel, 0.0
             reason = "non-finite action, braking"
-        G = max(len(self.planner_cfg.guesses), 1)
-        chosen_c = d.chosen.detach() // G
-        si = d.safety_intervened
-        self._warm = shift_controls(controls)
-        self._chosen = chosen_c
-        self._prev_pred, self._prev_agents, self._prev_path = predicted, agents_ref, states[:, 1:, :2]
+        si = result.diagnostics.safety_intervened
+        pipe.commit(rows, step)
         timing["total"] = 1000.0 * (time.perf_counter() - t0)
         self.last = ControlStep(
-            action=action, controls=np.array([a, w]), result=result, reference=ref_np, prediction=mixture,
+            action=action, controls=np.array([a, w]), result=result, reference=ref_np, prediction=step.mixture,
             agents=list(self._slots), phi=mean[0].detach().cpu().double().numpy(),
-            agent_mask=obs.agent_mask[0].cpu().numpy(), chosen=int(chosen_c[0]), fell_back=reason is not None,
+            agent_mask=obs.agent_mask[0].cpu().numpy(), chosen=int(step.chosen[0]), fell_back=reason is not None,
             fallback_reason=reason, safety_intervened=bool(si is not None and bool(si.any())),
             progress=self.route.progress, timing=timing)
         return action
@@ -504,7 +498,8 @@ class ProbingController:
         fresh predictor state."""
         on_road = {id(v) for v in tracked if v is not None}
         self._stash = {k: s for k, s in self._stash.items() if k in on_road}
-        particles, log_w = self._belief.particles.clone(), self._belief.log_weights.clone()
+        rows = self.rows
+        particles, log_w = rows.belief.particles.clone(), rows.belief.log_weights.clone()
         for i, ch in enumerate(changed):
             if not ch:
                 continue
@@ -517,10 +512,10 @@ class ProbingController:
             else:
                 fresh = initial_belief(self.config.belief, 1, [self._gen], dtype=self.dtype, device=self.device)
                 particles[0, i], log_w[0, i] = fresh.particles[0, 0], fresh.log_weights[0, 0]
-        self._belief = ParticleBelief(particles, log_w)
+        rows.belief = ParticleBelief(particles, log_w)
         mask = torch.tensor(changed, dtype=torch.bool, device=self.device)
-        self._pred_state = _reset_slots(self._pred_state, self._pred_fresh, mask)
-        self._obs_state = _reset_slots(self._obs_state, self._obs_fresh, mask)
+        rows.pred_state = _reset_slots(rows.pred_state, self._pred_fresh, mask)
+        rows.obs_state = _reset_slots(rows.obs_state, self._obs_fresh, mask)
 
     @staticmethod
     def _lap(timing: dict, key: str, since: float) -> float:

@@ -9,6 +9,10 @@ Each control step, for the episodes still running (rows of the batch)::
         ParticleBelief --reference (+ gap candidates)--> Planner.plan (one call)
         --u(0) = (a, ω) -> action_from_controls--> env.step
 
+Predict, belief and plan are :class:`~torchprobe.runner.pipeline.PlanningPipeline`'s,
+the code :class:`~torchprobe.control.ProbingController` runs on stock envs; this
+module adds the scenes' envs, their references and the per-episode records.
+
 An episode that ends (crash, time out, or ``max_steps``) gets one last
 observation and belief update, then its row leaves the batch; the others go on.
 Every per-episode quantity that lives in the batch (predictor state, belief,
@@ -28,7 +32,6 @@ agents are padded and masked), T horizon, C reference candidates.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import time
@@ -38,41 +41,21 @@ from typing import Any, Optional, Sequence
 import numpy as np
 import torch
 
-from ..belief import posterior_mean_cov
 from ..config import PlannerConfig
 from ..envs import make_env
 from ..envs.observe import HistoryBuffer, observe, stack_observations
 from ..observation import AgentLanes, SceneObservation
-from ..planner import Planner, PlanResult, braking_plan, shift_controls
+from ..planner import Planner
 from ..predictors import Predictor, make_predictor
-from ..types import EgoState
-from .belief_update import (agent_reference, belief_mode_probs, belief_observer, executed_ego_path, initial_belief,
-                            intended_ego_path, update_belief)
-from .metrics import EpisodeResult, episode_metrics
 from .config import LoopConfig
+from .metrics import EpisodeResult, episode_metrics
+from .pipeline import PlanningPipeline, PlanStep, RowState, take_rows
 from .reference import build_reference, candidate_costs, unused_candidate_costs
 from .route import route_reference
 
+__all__ = ["ClosedLoop", "RowState", "run_episodes", "take_rows", "to_observation"]
+
 Tensor = torch.Tensor
-
-
-def take_rows(obj: Any, idx: Tensor) -> Any:
-    """Select rows ``idx`` (dim 0) of every tensor in ``obj`` (a tensor, a dataclass
-    of them, or a tuple / list / dict); other values are returned unchanged."""
-    if obj is None:
-        return None
-    if isinstance(obj, torch.Tensor):
-        return obj[idx.to(obj.device)]
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        kw = {f.name: take_rows(getattr(obj, f.name), idx) for f in dataclasses.fields(obj) if f.init}
-        return dataclasses.replace(obj, **kw)
-    if isinstance(obj, tuple) and hasattr(obj, "_fields"):
-        return type(obj)(*(take_rows(x, idx) for x in obj))
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(take_rows(x, idx) for x in obj)
-    if isinstance(obj, dict):
-        return {k: take_rows(v, idx) for k, v in obj.items()}
-    return obj
 
 
 def to_observation(arrays: dict, dtype=torch.float32, device="cpu") -> SceneObservation:
@@ -134,42 +117,6 @@ class _Episode:
 _RECORDED = ("risk", "probs", "pred_means", "pred_covs", "plan", "particles", "log_weights", "frames")
 
 
-@dataclass
-class RowState:
-    """What the loop carries from one control step to the next, one row per running
-    episode (B rows); ``take(keep)`` keeps the rows of the episodes still running.
-
-    Fields:
-        index: the rows' indices into ``ClosedLoop.episodes``.
-        pred_state / obs_state: the predictor's / the belief's observer's state.
-        belief: ParticleBelief (B, N, M, D) after the last update.
-        prev_pred: the planner's prediction of the last step (its mode likelihoods
-            score this step's observation).
-        prev_obs_pred: the observer's prediction of the last step (None without one).
-        prev_agents: AgentReference of the last step; prev_path (B, T, 2) the last plan.
-        warm: (B, T, 2) the last plan's controls shifted one step (the warm start).
-        routes: (B, P, 2) the egos' routes (intersection scenes), else None.
-        chosen: (B,) the candidate reference committed to (-1: none yet).
-    """
-
-    index: list
-    pred_state: Any
-    obs_state: Any
-    belief: Any
-    routes: Optional[Tensor] = None
-    prev_pred: Any = None
-    prev_obs_pred: Any = None
-    prev_agents: Any = None
-    prev_path: Optional[Tensor] = None
-    warm: Optional[Tensor] = None
-    chosen: Optional[Tensor] = None
-
-    def take(self, keep: list[int]) -> "RowState":
-        idx = torch.tensor(keep, dtype=torch.long)
-        kw = {f.name: take_rows(getattr(self, f.name), idx) for f in dataclasses.fields(self) if f.name != "index"}
-        return RowState(index=[self.index[i] for i in keep], **kw)
-
-
 class ClosedLoop:
     """B episodes in lock-step with one batched planner call per control step.
 
@@ -215,17 +162,13 @@ class ClosedLoop:
         self.planner = planner if planner is not None else Planner(planner_cfg or PlannerConfig())
         self.cfg: PlannerConfig = getattr(self.planner, "cfg", planner_cfg or PlannerConfig())
         self.objective = self.cfg.effective_objective()
-        # [m/s²] the loop's own braking fallback, never beyond the control bounds
-        self._fallback_decel = min(abs(self.cfg.fallback_decel), -self.cfg.accel_bounds[0])
         T, dt = self.objective.horizon, self.objective.dt
         self.predictor = predictor if predictor is not None else make_predictor(loop.predictor, horizon=T, dt=dt)
-        if self.predictor.horizon != T or abs(self.predictor.dt - dt) > 1e-9:
-            raise ValueError(f"predictor: horizon {self.predictor.horizon} / dt {self.predictor.dt} do not match "
-                             f"the planner's {T} / {dt}")
         self.predictor_name = loop.predictor if predictor is None else getattr(self.predictor, "name", "custom")
+        self.pipeline = PlanningPipeline(self.planner, self.predictor, loop.belief, loop.mode_probs,
+                                         planner_cfg=self.cfg, dtype=dtype, device=device)
+        self.observer: Optional[Predictor] = self.pipeline.observer
         self.belief_cfg = loop.belief
-        # the belief's observation model: the planner's prediction, or speed modes of its own
-        self.observer: Optional[Predictor] = belief_observer(loop.belief, T, dt)
         self.reference_cfg = loop.reference
         self.env_overrides = dict(env_overrides or {})
         self.history_length = loop.history_length
@@ -234,8 +177,6 @@ class ClosedLoop:
         self.render = bool(render and record)
         self.settle_time = loop.settle_time
         self.prefill_history = loop.prefill_history
-        mode_probs = loop.mode_probs
-        self._belief_probs = mode_probs == "belief" or (mode_probs == "auto" and self.cfg.name != "cc_mpc")
         self.batch_id = ""
         self.episodes: list[_Episode] = []
         self.max_steps: Optional[int] = None
@@ -297,7 +238,6 @@ class ClosedLoop:
             P = max(len(ep.route) for ep in self.episodes)
             routes = torch.tensor(np.stack([np.concatenate([ep.route, np.repeat(ep.route[-1:], P - len(ep.route), 0)])
                                             for ep in self.episodes]), dtype=self.dtype, device=self.device)
-        B = len(self.episodes)
         self._t = 0
         self._planner_ms: list[float] = []
         self._timing = dict(sim_s=0.0, observe_s=0.0, predict_s=0.0, belief_s=0.0, plan_s=0.0)
@@ -305,11 +245,7 @@ class ClosedLoop:
         self._t0 = time.perf_counter()
         self._wall = 0.0
         self._num_agents = N
-        self.rows = RowState(
-            index=list(range(B)), routes=routes,
-            pred_state=self.predictor.init_state(B, N, self.device, self.dtype),
-            obs_state=None if self.observer is None else self.observer.init_state(B, N, self.device, self.dtype),
-            belief=initial_belief(self.belief_cfg, N, [e.generator for e in self.episodes], self.dtype, self.device))
+        self.rows = self.pipeline.initial_state(N, [e.generator for e in self.episodes], routes)
 
     @staticmethod
     def _record_info(ep: _Episode, info: dict, N: int, goal: bool) -> None:
@@ -338,14 +274,10 @@ class ClosedLoop:
         if not self.rows.index:
             return False
         eps = [self.episodes[e] for e in self.rows.index]
-        obs, out, seen_by = self._observe_and_predict(eps)
-        self._update_belief(eps, obs, seen_by)
-        rows = self.rows
-        rows.pred_state = out.state
-        if self.observer is not None:
-            rows.obs_state, rows.prev_obs_pred = seen_by.state, seen_by.mixture
+        obs, pred = self._observe_and_predict(eps)
+        self._update_belief(eps, obs, pred)
         keep = [i for i, ep in enumerate(eps) if not ep.done]
-        mixture = out.mixture
+        mixture = pred.out.mixture
         if len(keep) < len(eps):
             idx = torch.tensor(keep, dtype=torch.long)
             self.rows = self.rows.take(keep)
@@ -358,39 +290,29 @@ class ClosedLoop:
         plan, probing = self._plan(eps, obs, mixture)
         self._planner_ms.append(1000.0 * (time.perf_counter() - tick))
         self._lap("plan_s", tick)
-        self._apply(eps, obs, plan, probing)
+        self._apply(eps, plan, probing)
         self._t += 1
         return True
 
     def _observe_and_predict(self, eps: list):
         """Observe every running env, then predict (every row, ended ones too: a
         predictor's output may carry the likelihood of this observation under its
-        previous modes, for the belief). Returns obs, the planner's prediction and
-        the belief observer's (the same one without an observer)."""
+        previous modes, for the belief). Returns obs and the pipeline's Prediction."""
         tick = time.perf_counter()
         obs = to_observation(stack_observations([observe(ep.env.unwrapped, ep.history) for ep in eps]),
                              self.dtype, self.device)
         tick = self._lap("observe_s", tick)
-        out = self.predictor(obs, self.rows.pred_state)
-        seen_by = out if self.observer is None else self.observer(obs, self.rows.obs_state)
+        pred = self.pipeline.predict(self.rows, obs)
         self._lap("predict_s", tick)
-        return obs, out, seen_by
+        return obs, pred
 
-    def _update_belief(self, eps: list, obs, seen_by) -> None:
+    def _update_belief(self, eps: list, obs, pred) -> None:
         """Bayes-update the belief with what each driver did since the last step
         (under the last step's prediction), and record φ̂."""
         tick = time.perf_counter()
         rows = self.rows
-        if rows.prev_pred is not None:
-            observed = obs.current[..., :2]
-            seen = obs.agent_mask & obs.history_mask[:, :, -1]
-            path = executed_ego_path(rows.prev_path, obs.ego[:, :2])
-            before = rows.prev_pred if self.observer is None else rows.prev_obs_pred
-            rows.belief, _ = update_belief(rows.belief, before, rows.prev_agents, path, observed, seen,
-                                           self.belief_cfg, self.objective, [ep.generator for ep in eps],
-                                           seen_by.mode_log_likelihood, seen_by.mode_log_likelihood_mask,
-                                           vehicle_length=eps[0].vehicle_length)
-        mean, _ = posterior_mean_cov(rows.belief, validate=False)
+        self.pipeline.update(rows, obs, pred, [ep.generator for ep in eps], vehicle_length=eps[0].vehicle_length)
+        mean = self.pipeline.belief_mean(rows)
         for i, ep in enumerate(eps):
             ep.phi.append(mean[i].detach().cpu().double().numpy())
             if self.record:
@@ -398,10 +320,10 @@ class ClosedLoop:
                 ep.extra["log_weights"].append(rows.belief.log_weights[i].detach().cpu().numpy())
         self._lap("belief_s", tick)
 
-    def _plan(self, eps: list, obs, mixture):
-        """The references (gap candidates or route speeds), the mode probabilities
-        the planner weighs, the candidates' selection costs, and the batched plan.
-        Returns (plan inputs and result as a dict, probing (B,) bool)."""
+    def _plan(self, eps: list, obs, mixture) -> tuple[PlanStep, torch.Tensor]:
+        """The references (gap candidates or route speeds) and the candidates'
+        selection costs, then the pipeline's batched plan.
+        Returns (the PlanStep, probing (B,) bool)."""
         rows, oc = self.rows, self.objective
         T, dt = oc.horizon, oc.dt
         kw = dict(dtype=self.dtype, device=self.device)
@@ -410,7 +332,6 @@ class ClosedLoop:
         origin_y = torch.tensor([ep.origin_y for ep in eps], **kw)
         speed = v_bar if self.reference_cfg.desired_speed is None else torch.full_like(
             v_bar, self.reference_cfg.desired_speed)
-        agents_ref = agent_reference(obs, v_bar, T, dt)
         current = torch.where(obs.agent_mask[..., None], obs.current, torch.zeros_like(obs.current))
         rc = self.reference_cfg
         # before commit_time the ego probes: every gap candidate noses in where the ego
@@ -422,46 +343,29 @@ class ClosedLoop:
         else:
             reference, valid = build_reference(obs.ego, current, obs.agent_mask, T, dt, lane_y, speed, rc,
                                                origin_y if rc.hold == "origin" else None, probing=probing)
-        predicted = mixture  # the next step's belief update weighs the predictor's own p_k
-        if self._belief_probs:
-            mixture = dataclasses.replace(mixture, probs=belief_mode_probs(
-                rows.belief, mixture, agents_ref, intended_ego_path(obs.ego, rows.prev_path, T, dt), oc))
         cand_cost = None
         if reference.dim() == 4 and (rc.progress_weight > 0 or rc.switch_cost > 0):
             cand_cost = candidate_costs(reference, speed * (T * dt), rows.chosen, rc, switching=~probing)
         if valid is not None:
             shut = unused_candidate_costs(valid).to(**kw)
             cand_cost = shut if cand_cost is None else cand_cost + shut
-        extra = {} if cand_cost is None else {"candidate_cost": cand_cost}
-        result: PlanResult = self.planner.plan(EgoState(obs.ego), reference, mixture, rows.belief, agents_ref,
-                                               warm_start=rows.warm, **extra)
-        return dict(result=result, mixture=mixture, predicted=predicted, agents=agents_ref), probing
+        return self.pipeline.plan(rows, obs, mixture, reference, v_bar, cand_cost), probing
 
-    def _apply(self, eps: list, obs, plan: dict, probing: Tensor) -> None:
-        """Send each episode the first control of its plan (never NaN: braking
-        within the bounds instead, reported as a fallback), step the envs, record
-        the step, and carry the warm start, the commitment and this step's
+    def _apply(self, eps: list, plan: PlanStep, probing: torch.Tensor) -> None:
+        """Send each episode the first control of its (finite) plan, step the envs,
+        record the step, and carry the warm start, the commitment and this step's
         prediction to the next step."""
         tick = time.perf_counter()
-        result, mixture = plan["result"], plan["mixture"]
-        T, dt = self.objective.horizon, self.objective.dt
-        controls, states = result.controls.detach(), result.states.detach()
-        fell_back = result.diagnostics.fell_back.detach().cpu().numpy().astype(bool).copy()
+        result, mixture, states = plan.result, plan.mixture, plan.states
+        dt = self.objective.dt
+        fell_back = plan.fell_back.cpu().numpy().astype(bool).copy()
         si = result.diagnostics.safety_intervened  # None: a planner without the safety layer
         intervened = (np.zeros(len(eps), dtype=bool) if si is None
                       else si.detach().cpu().numpy().astype(bool).reshape(len(eps)))
-        bad = ~(torch.isfinite(controls).flatten(1).all(1) & torch.isfinite(states).flatten(1).all(1))
-        if bool(bad.any()):  # never send NaN, even if the planner did not flag it
-            fb_u, fb_x = braking_plan(obs.ego, T, dt, self._fallback_decel)
-            controls = torch.where(bad[:, None, None], fb_u, controls)
-            states = torch.where(bad[:, None, None], fb_x, states)
-            fell_back |= bad.cpu().numpy()
-        G = len(self.cfg.guesses)
-        chosen_t = result.diagnostics.chosen.detach() // max(G, 1)
-        chosen = chosen_t.cpu().numpy()
+        chosen = plan.chosen.cpu().numpy()
         info = result.diagnostics.info_per_agent.detach().cpu().double().numpy()
         violation = result.diagnostics.constraint_violation.detach().cpu().double().numpy()
-        u0 = controls[:, 0].detach().cpu().double().numpy()
+        u0 = plan.controls[:, 0].detach().cpu().double().numpy()
         if self.record:
             rec = dict(risk=result.diagnostics.risk.detach().amax(-1), probs=mixture.probs.detach(),
                        pred_means=mixture.means.detach(), pred_covs=mixture.covs.detach(), plan=states)
@@ -476,7 +380,7 @@ class ClosedLoop:
             a, w = float(u0[i, 0]), float(u0[i, 1])
             action = u.action_from_controls(a, w)
             if not np.all(np.isfinite(action)):
-                action = u.action_from_controls(-self._fallback_decel, 0.0)
+                action = u.action_from_controls(-self.pipeline.fallback_decel, 0.0)
                 fell_back[i] = True
             _, _, term, trunc, inf = ep.env.step(action)
             ep.steps += 1
@@ -500,14 +404,11 @@ class ClosedLoop:
                 ep.extra["frames"].append(np.asarray(ep.env.render(), dtype=np.uint8))
         self._lap("sim_s", tick)
 
-        rows = self.rows
-        rows.warm = shift_controls(controls)
         # a choice among the coinciding probing candidates commits to nothing: -1
         # (none), so the first committed step is free to pick any gap
-        rows.chosen = torch.where(probing.to(chosen_t.device), torch.full_like(chosen_t, -1), chosen_t)
-        rows.prev_pred = plan["predicted"]
-        rows.prev_agents = plan["agents"]
-        rows.prev_path = states[:, 1:, :2]
+        chosen_t = plan.chosen
+        self.pipeline.commit(self.rows, plan, torch.where(probing.to(chosen_t.device),
+                                                          torch.full_like(chosen_t, -1), chosen_t))
 
     def _lap(self, key: str, since: float) -> float:
         now = time.perf_counter()
