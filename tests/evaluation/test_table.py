@@ -224,10 +224,10 @@ def _timed(planner, seed, success, t, duration, collision=False):
             "collision": collision, "time_to_merge": t if success else None, "duration": duration}
 
 
-def test_success_by_rows_are_kaplan_meier():
+def test_success_by_rows_are_cumulative_incidences():
     from torchprobe.evaluation import survival
 
-    # a: merges at 8, 12, 12 and 18 s; one collision at 9 s (censored); one time-out at 25 s
+    # a: merges at 8, 12, 12 and 18 s; one collision at 9 s (a competing event); one time-out at 25 s
     a = [_timed("a", 0, True, 8.0, 10.0), _timed("a", 1, True, 12.0, 14.0), _timed("a", 2, True, 12.0, 14.0),
          _timed("a", 3, True, 18.0, 20.0), _timed("a", 4, False, None, 9.0, collision=True),
          _timed("a", 5, False, None, 25.0)]
@@ -236,20 +236,19 @@ def test_success_by_rows_are_kaplan_meier():
     t = summarize(a + b, LANE_CHANGE_METRICS, reference="a", resamples=R)
     by = {m.at: m for m in LANE_CHANGE_METRICS if m.kind == "survival"}
     assert sorted(by) == [10.0, 15.0, 20.0, 25.0] and all(m.event_time == "time_to_merge" for m in by.values())
-    # by hand: at 8 s 6 at risk, 1 merge -> S = 5/6; the collision leaves at 9 s; at 12 s 4 at risk, 2 merge
-    # -> S = 5/6 * 2/4; at 18 s 2 at risk, 1 merge -> S = 5/6 * 1/2 * 1/2
-    for at, s_at, events in [(10.0, 5 / 6, 1), (15.0, 5 / 12, 3), (20.0, 5 / 24, 4), (25.0, 5 / 24, 4)]:
+    # nothing censored before 25 s: F(t) is the share of the 6 that merged by t (the collision counts as a failure)
+    est = survival.cumulative_incidence([8, 12, 12, 18, 9, 25], [1, 1, 1, 1, 2, 0])
+    for at, f_at, events in [(10.0, 1 / 6, 1), (15.0, 3 / 6, 3), (20.0, 4 / 6, 4), (25.0, 4 / 6, 4)]:
         cell = t.cells[("a", by[at].key)]
         assert (cell.n, cell.events) == (6, events)
-        assert cell.rate == pytest.approx(1 - s_at, abs=1e-12)
-        km = survival.kaplan_meier([8, 12, 12, 18, 9, 25], [1, 1, 1, 1, 0, 0])
-        lo, hi = km.success_at(at)[1:]
+        assert cell.rate == pytest.approx(f_at, abs=1e-12)
+        lo, hi = est.success_at(at)[1:]
         assert (cell.lo, cell.hi) == (lo, hi) and lo < cell.rate < hi
     # b: every episode ended by 12 s, one merged: S(10) = 5/6 is known, S(15) is not
     assert t.cells[("b", by[10.0].key)].rate == pytest.approx(1 / 6)
     assert t.cell_text("b", by[15.0]) == "–" and t.cells[("b", by[15.0].key)].n == 6
     md = t.to_markdown()
-    assert "| Success by 15 s ↑ | 58.3 % [" in md and "Kaplan–Meier" in md
+    assert "| Success by 15 s ↑ | 50.0 % [" in md and "Aalen–Johansen" in md
     paired_part = md.split("Paired tests")[1]
     assert "Success by" not in paired_part.split("\n\n")[1]  # no paired test of these rows
     assert ("b", by[10.0].key) not in t.paired

@@ -28,14 +28,14 @@ class ProbingWrapper(gymnasium.Wrapper):
         env = ProbingWrapper(make_stock_env("highway-v0"), PlannerConfig(name="probing"))
         obs, info = env.reset(seed=0)
         obs, reward, terminated, truncated, info = env.step(None)    # the planner's action
-        info["torchprobe"]["controls"], info["torchprobe"]["phi"]  # (a, ω); φ̂ (N, D)
+        report = info.get("torchprobe")    # its controls (a, ω), phi φ̂ (N, D), ...
 
     Args:
         env: a highway-env env with continuous actions (``make_stock_env``).
         planner_cfg, predictor, **options: the controller's (:class:`ProbingController`),
             or ``controller=`` one already built.
 
-    ``info["torchprobe"]``: ``planned`` (the controller's action), ``applied`` (what
+    ``info["torchprobe"]`` (a dict): ``planned`` (the controller's action), ``applied`` (what
     was sent), ``shadow`` (an action was given), ``controls`` (2,) [a, ω],
     ``phi`` (N, D), ``agent_mask`` (N,), ``fell_back``, ``fallback_reason``,
     ``safety_intervened``, ``progress`` [m] and ``timing`` [ms per stage].

@@ -49,13 +49,14 @@ where results go:
   (under --out-root; <name>__<time>/ with --set name=...), holding:
     config.yaml    the resolved config
     results.jsonl  one episode per line, appended as each batch finishes
-    table.md       the table (also printed; "success by 10/15/20/25 s": Kaplan-Meier),
+    table.md       the table (also printed; "success by 10/15/20/25 s":
+                   cumulative incidence),
                    table.csv the same as data
     summary.json   table, episode counts, and the timing split (also printed)
     tensorboard/   the dashboard (every episode, one run per arm; the first
                    video_episodes seeds of each arm re-run recorded, with GIFs)
     figures/       metric bars with 95 % intervals, success vs time limit
-                   (Kaplan-Meier, 95 % bands), sample trajectories, risk
+                   (cumulative incidence, 95 % bands), sample trajectories, risk
                    (paper Fig. 2) and φ₂ (Fig. 4) plots
 
 resuming:

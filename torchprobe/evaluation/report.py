@@ -1,7 +1,7 @@
 """What an evaluation leaves besides its tables: a TensorBoard dashboard of every
 episode (one sub-run per arm: the planner, or ``planner/predictor`` when
 predictors are compared), a bar chart of the metrics with their intervals, the
-success-by-time-limit curves (Kaplan–Meier, :mod:`.survival`), and a few
+success-by-time-limit curves (cumulative incidence, :mod:`.survival`), and a few
 episodes re-run with recording and rendering (trajectory plots, Fig. 2 / Fig. 4
 figures, GIFs) so that the numbers can be looked at.
 
@@ -39,7 +39,7 @@ def sample_episodes(cfg: EvalConfig, progress: bool = False) -> list:
 
 
 def success_curves(cfg: EvalConfig, rows: list[dict]) -> dict:
-    """{arm label: :class:`survival.KaplanMeier`} of the time to merge / cross,
+    """{arm label: :class:`survival.CumulativeIncidence`} of success (time to merge / cross),
     arms in config order (those with rows)."""
     key, _ = EVENT_TIME[cfg.metrics]
     present = {cfg.row_label(r) for r in rows}

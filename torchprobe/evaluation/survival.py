@@ -1,30 +1,42 @@
-"""Success as a function of the time limit: Kaplan–Meier estimates of the time to
-merge (lane change) or to cross (intersection).
+"""Success as a function of the time limit: the cumulative incidence of success
+(time to merge, lane change; time to cross, intersection), with collisions as a
+competing event.
 
-An episode that succeeds is an *event* at its time to merge / cross; one that
-never succeeds (it timed out, was cut at ``max_steps``, or collided) is
-*censored* at its end (``duration``): all that is known is that it had not
-succeeded by then. :func:`kaplan_meier` is the product-limit estimator
+An episode ends in one of three ways: it succeeds (the event of interest, at its
+time to merge / cross), it collides (a competing event, at its end: a collided
+episode can no longer succeed), or it runs out of time or steps (censored at its
+end: all that is known is that nothing had happened by then).
 
-    S(t) = prod_{t_i <= t} (1 - d_i / n_i)
+Why not 1 - Kaplan–Meier: censoring the collisions treats a collided episode as
+one that might still have succeeded later, so 1 - KM estimates the success of a
+world without collisions, and overstates it. The Aalen–Johansen
+estimate of the cumulative incidence of success,
 
-over the distinct event times t_i (d_i events there, n_i episodes still at risk:
-event or censoring time >= t_i; a censoring tied with an event counts as at risk,
-the usual convention), with Greenwood's variance
+    F(t) = sum_{t_j <= t} S(t_j-) d1_j / n_j,
 
-    Var S(t) = S(t)^2 sum_{t_i <= t} d_i / (n_i (n_i - d_i)).
+over the distinct times t_j of any event (d_j events there, d1_j of them
+successes, n_j episodes at risk: event or censoring time >= t_j; a censoring
+tied with an event counts as at risk), with S the Kaplan–Meier estimate of
+"nothing has happened yet" (both kinds of event), counts a collision as a
+failure for good: without censoring before t, F(t) is exactly the share of
+episodes that succeeded by t.
 
-The confidence band is by default the log-log one (Greenwood's variance carried
-to log(-log S), Kalbfleisch & Prentice), which stays inside [0, 1]; "linear" is
-S ± z sqrt(Var), clipped. Where S is 0 or 1 the band has zero width (Greenwood's
-variance is 0 there); the table's cells (:func:`success_by`) then use a Wilson
-interval instead. Past the last observed time S is undefined (NaN) unless it has
-reached 0. The tests check it against scipy.stats.ecdf, a hand-computed example,
-and the empirical CDF (no censoring).
+Its variance is the delta-method one (Marubini & Valsecchi; as in Stata's
+stcompet):
 
-"Success by t" = 1 - S(t). Collisions are censored, not failures for good, so it
-estimates the success by t of episodes that do not collide; it can exceed the
-success rate, which counts a collision as a failure.
+    Var F(t) = sum_{t_j <= t} ( [F(t) - F(t_j)]^2 d_j / (n_j (n_j - d_j))
+                                + S(t_j-)^2 d1_j (n_j - d1_j) / n_j^3
+                                - 2 [F(t) - F(t_j)] S(t_j-) d1_j / n_j^2 ),
+
+which is Greenwood's without collisions and the binomial F (1 - F) / n without
+censoring (the tests check both, and the band's coverage by simulation). The
+band is by default the log-log one (F^exp(±z se / (F log F))), which stays
+inside [0, 1]; "linear" is F ± z se, clipped. Where F is 0 or 1 the band has
+zero width; the table's cells (:func:`success_by`) then use a Wilson interval.
+Past the last observed time F is undefined (NaN) unless nobody is left at risk.
+
+:func:`kaplan_meier` (the product-limit estimate with Greenwood's variance,
+checked against scipy.stats.ecdf) is kept for single-cause data.
 """
 from __future__ import annotations
 
@@ -150,6 +162,126 @@ def kaplan_meier(durations: Iterable[float], observed: Iterable[bool], confidenc
                        censored=np.sort(t[~e]), confidence=confidence, method=method)
 
 
+# --------------------------------------------------------------------------- competing risks
+
+
+@dataclass(frozen=True)
+class CumulativeIncidence:
+    """An Aalen–Johansen estimate of the cumulative incidence of success (see the
+    module docstring).
+
+    times (K,): the distinct times of any event, increasing; at_risk (K,), events
+    (K,) (of any kind), successes (K,): n_j, d_j, d1_j there; incidence (K,): F just
+    after each; lower / upper (K,): its confidence band; stderr (K,): the
+    delta-method standard error; survival (K,): S, nothing has happened yet,
+    just after each. n: observations; max_time: the largest observed time
+    (nan without observations); censored (C,): the censoring times, sorted (for
+    tick marks); complete: nobody is left at risk after the last event (F is
+    known from then on).
+    """
+
+    times: np.ndarray
+    at_risk: np.ndarray
+    events: np.ndarray
+    successes: np.ndarray
+    incidence: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    stderr: np.ndarray
+    survival: np.ndarray
+    n: int
+    max_time: float
+    censored: np.ndarray
+    confidence: float = 0.95
+    method: str = "log-log"
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.times.size and self.survival[-1] == 0.0)
+
+    def _index(self, t: float) -> int:
+        return int(np.searchsorted(self.times, t, side="right")) - 1
+
+    def defined_at(self, t: float) -> bool:
+        """Whether F(t) is estimable: t within the follow-up, or nobody left at risk."""
+        if self.n == 0 or not math.isfinite(t):
+            return False
+        return t <= self.max_time or self.complete
+
+    def success_at(self, t: float) -> tuple[float, float, float]:
+        """(F(t), lower, upper): the estimated share that succeeded by t; (0, 0, 0)
+        before the first event; NaNs where not :meth:`defined_at`."""
+        if not self.defined_at(t):
+            return math.nan, math.nan, math.nan
+        i = self._index(t)
+        if i < 0:
+            return 0.0, 0.0, 0.0
+        return float(self.incidence[i]), float(self.lower[i]), float(self.upper[i])
+
+    def events_by(self, t: float) -> int:
+        """Successes observed at or before t."""
+        return int(self.successes[: self._index(t) + 1].sum())
+
+    def step(self) -> dict:
+        """The step function for plotting: ``x`` (K+2,) 0, the event times, then
+        max_time; ``incidence`` / ``lower`` / ``upper`` (K+2,) the values from each x
+        on (to be drawn ``where="post"``); ``complete`` (see the class)."""
+        end = self.max_time if math.isfinite(self.max_time) else 0.0
+        last = self.times[-1] if self.times.size else 0.0
+        x = np.concatenate([[0.0], self.times, [max(end, last)]])
+        pad = (lambda a: np.concatenate([[0.0], a, a[-1:] if a.size else [0.0]]))
+        return dict(x=x, incidence=pad(self.incidence), lower=pad(self.lower), upper=pad(self.upper),
+                    complete=self.complete)
+
+
+def cumulative_incidence(durations: Iterable[float], outcomes: Iterable[int], confidence: float = 0.95,
+                         method: str = "log-log") -> CumulativeIncidence:
+    """The Aalen–Johansen cumulative incidence of SUCCESS in ``durations`` (n,)
+    (finite, >= 0) with ``outcomes`` (n,) SUCCESS, COLLISION (any other nonzero
+    code counts as a competing event too) or CENSORED; ``method`` of the band:
+    "log-log" (default) or "linear" (see the module docstring)."""
+    if method not in CI_METHODS:
+        raise ValueError(f"method must be one of {CI_METHODS}, got {method!r}")
+    z = _z(confidence)
+    t = np.asarray(list(durations), dtype=np.float64).reshape(-1)
+    o = np.asarray(list(outcomes), dtype=np.int64).reshape(-1)
+    if t.shape != o.shape:
+        raise ValueError(f"durations and outcomes differ in length: {t.size} vs {o.size}")
+    if t.size and not (np.isfinite(t).all() and (t >= 0).all()):
+        raise ValueError("durations must be finite and >= 0")
+    if (o < 0).any():
+        raise ValueError(f"outcomes must be >= 0 (0 censored, 1 success, 2 collision), got {int(o.min())}")
+    event = o > 0
+    times = np.unique(t[event])
+    at = t[None, :] == times[:, None]  # (K, n)
+    n_j = (t[None, :] >= times[:, None]).sum(1).astype(np.float64)
+    d_j = (at & event[None]).sum(1).astype(np.float64)
+    d1_j = (at & (o == SUCCESS)[None]).sum(1).astype(np.float64)
+    surv = np.cumprod(1.0 - d_j / n_j)
+    before = np.concatenate([[1.0], surv[:-1]])  # S(t_j-)
+    F = np.cumsum(before * d1_j / n_j)
+    # where everyone at risk had an event, S = 0 and F is constant from there on: the term is 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g = np.where(n_j > d_j, d_j / (n_j * (n_j - d_j)), 0.0)
+    diff = np.tril(F[:, None] - F[None, :])  # (K, K): F(t_k) - F(t_j), j <= k
+    low = np.tril(np.ones_like(diff))
+    var = ((diff ** 2) * g[None]).sum(1) + (low * (before ** 2 * d1_j * (n_j - d1_j) / n_j ** 3)[None]).sum(1) \
+        - 2.0 * (diff * (before * d1_j / n_j ** 2)[None]).sum(1)
+    se = np.sqrt(np.clip(var, 0.0, None))
+    inner = (F > 0.0) & (F < 1.0) & (se > 0.0)
+    if method == "linear":
+        lo, hi = np.clip(F - z * se, 0.0, 1.0), np.clip(F + z * se, 0.0, 1.0)
+    else:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a = np.where(inner, z * se / (F * np.abs(np.log(np.where(inner, F, 0.5)))), 0.0)
+        lo, hi = F ** np.exp(a), F ** np.exp(-a)
+    lo, hi = np.where(inner, lo, F), np.where(inner, hi, F)
+    return CumulativeIncidence(times=times, at_risk=n_j.astype(np.int64), events=d_j.astype(np.int64),
+                               successes=d1_j.astype(np.int64), incidence=F, lower=lo, upper=hi, stderr=se,
+                               survival=surv, n=int(t.size), max_time=float(t.max()) if t.size else math.nan,
+                               censored=np.sort(t[~event]), confidence=confidence, method=method)
+
+
 # --------------------------------------------------------------------------- from result rows
 
 
@@ -160,34 +292,40 @@ def _num(v) -> Optional[float]:
     return f if math.isfinite(f) else None
 
 
-def success_times(rows: Iterable[Mapping], time_key: str) -> tuple[np.ndarray, np.ndarray]:
-    """(durations (n,), observed (n,)) of result rows: a successful episode is an
-    event at ``row[time_key]`` (time_to_merge / time_to_cross), any other one is
-    censored at ``row["duration"]``. Rows that lack the time they need are left
-    out. Times are rounded to 1e-9 s, so that k dt computed two ways ties."""
-    t, e = [], []
+#: Outcome codes of :func:`outcome_times` and :func:`cumulative_incidence`.
+CENSORED, SUCCESS, COLLISION = 0, 1, 2
+
+
+def outcome_times(rows: Iterable[Mapping], time_key: str) -> tuple[np.ndarray, np.ndarray]:
+    """(times (n,), outcomes (n,)) of result rows: a successful episode is a
+    SUCCESS at ``row[time_key]`` (time_to_merge / time_to_cross), a collided one a
+    COLLISION at ``row["duration"]``, any other one CENSORED at its duration. Rows
+    that lack the time they need are left out. Times are rounded to 1e-9 s, so
+    that k dt computed two ways ties."""
+    t, o = [], []
     for r in rows:
         ok = bool(r.get("success"))
         v = _num(r.get(time_key)) if ok else _num(r.get("duration"))
         if v is None:
             continue
         t.append(round(v, 9))
-        e.append(ok)
-    return np.asarray(t, dtype=np.float64), np.asarray(e, dtype=bool)
+        o.append(SUCCESS if ok else COLLISION if bool(r.get("collision")) else CENSORED)
+    return np.asarray(t, dtype=np.float64), np.asarray(o, dtype=np.int64)
 
 
 def estimate(rows: Iterable[Mapping], time_key: str, confidence: float = 0.95,
-             method: str = "log-log") -> KaplanMeier:
-    """:func:`kaplan_meier` of :func:`success_times`."""
-    t, e = success_times(rows, time_key)
-    return kaplan_meier(t, e, confidence, method)
+             method: str = "log-log") -> "CumulativeIncidence":
+    """:func:`cumulative_incidence` of success in :func:`outcome_times`."""
+    t, o = outcome_times(rows, time_key)
+    return cumulative_incidence(t, o, confidence, method)
 
 
 @dataclass(frozen=True)
 class SuccessBy:
-    """A table cell: 1 - S(at) over n episodes (events of them observed by ``at``),
-    (lo, hi) its confidence interval; NaN where not estimable. interval:
-    "greenwood" (the estimate's band) or "wilson" (see :func:`success_by`)."""
+    """A table cell: F(at), the cumulative incidence of success, over n episodes
+    (events: the successes by ``at``), (lo, hi) its confidence interval; NaN where
+    not estimable. interval: "delta" (the estimate's band) or "wilson" (see
+    :func:`success_by`)."""
 
     n: int
     events: int
@@ -195,30 +333,30 @@ class SuccessBy:
     rate: float
     lo: float
     hi: float
-    interval: str = "greenwood"
+    interval: str = "delta"
 
 
-def success_by(km: KaplanMeier, at: float) -> SuccessBy:
-    """The :class:`SuccessBy` cell of ``km`` at time ``at``.
+def success_by(est: CumulativeIncidence, at: float) -> SuccessBy:
+    """The :class:`SuccessBy` cell of ``est`` at time ``at``.
 
-    Where the estimate is 0 or 1 Greenwood's band has zero width (a 100 % [100, 100]
-    from three episodes says nothing); there the interval is the Wilson score
-    interval of the events by ``at`` among the episodes whose outcome at ``at`` is
-    known (not censored before it): without censoring before ``at`` the estimate
-    is exactly that proportion."""
-    rate, lo, hi = km.success_at(at)
-    events = km.events_by(at)
+    Where the estimate is 0 or 1 its band has zero width (a 100 % [100, 100] from
+    three episodes says nothing); there the interval is the Wilson score interval
+    of the successes by ``at`` among the episodes whose outcome at ``at`` is known
+    (not censored before it): without censoring before ``at`` the estimate is
+    exactly that proportion."""
+    rate, lo, hi = est.success_at(at)
+    events = est.events_by(at)
     if math.isfinite(rate) and lo == hi:
         from .stats import wilson_interval
 
-        known = km.n - int(np.searchsorted(km.censored, at, side="left"))
-        lo, hi = wilson_interval(events, known, km.confidence)
-        return SuccessBy(n=km.n, events=events, at=float(at), rate=rate, lo=lo, hi=hi, interval="wilson")
-    return SuccessBy(n=km.n, events=events, at=float(at), rate=rate, lo=lo, hi=hi)
+        known = est.n - int(np.searchsorted(est.censored, at, side="left"))
+        lo, hi = wilson_interval(events, known, est.confidence)
+        return SuccessBy(n=est.n, events=events, at=float(at), rate=rate, lo=lo, hi=hi, interval="wilson")
+    return SuccessBy(n=est.n, events=events, at=float(at), rate=rate, lo=lo, hi=hi)
 
 
 def curves(rows: Sequence[Mapping], time_key: str, label_of=lambda r: str(r["planner"]),
-           labels: Optional[Sequence[str]] = None, confidence: float = 0.95) -> dict[str, KaplanMeier]:
+           labels: Optional[Sequence[str]] = None, confidence: float = 0.95) -> dict[str, CumulativeIncidence]:
     """{label: its :func:`estimate`} of rows grouped by ``label_of(row)`` (in
     ``labels`` order when given, else order of appearance)."""
     groups: dict[str, list] = {lab: [] for lab in (labels or ())}

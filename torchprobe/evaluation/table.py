@@ -8,8 +8,9 @@ matched on (scene, seed). :class:`EvalTable` renders Markdown, CSV and JSON.
 
 A column is whatever the rows' ``planner`` holds: ``torchprobe eval`` comparing
 predictors relabels its rows ``planner/predictor`` (one column per arm) first.
-The "success by t" rows are Kaplan–Meier estimates (:mod:`.survival`): 1 - S(t)
-of the time to merge / cross, episodes without success censored at their end.
+The "success by t" rows are cumulative incidences of success (:mod:`.survival`,
+Aalen–Johansen): the share that merged / crossed by t, a collision a competing
+event, a time-out censored at its end.
 """
 from __future__ import annotations
 
@@ -29,8 +30,8 @@ MISSING = "–"  # en dash: cell with no defined value (n = 0)
 class Metric:
     """One table row. kind "rate": bool per episode, shown in %; kind "mean":
     float per episode in ``unit``, averaged where defined (not None/NaN); kind
-    "survival": 1 - Kaplan–Meier S(``at``) of the row key ``event_time``
-    (successes are events there, other episodes censored at ``duration``), in %,
+    "survival": the cumulative incidence of success F(``at``) of the row key
+    ``event_time`` (collisions competing, other episodes censored at ``duration``), in %,
     with no paired test. higher_is_better: None where neither direction is
     better; digits: decimals of a mean cell."""
 
@@ -70,7 +71,7 @@ _SAFETY = (Metric("min_gap", "Min gap", "mean", "m", True),
 
 
 def success_by_metric(event_time: str, at: float) -> Metric:
-    """The "Success by <at> s" row: 1 - Kaplan–Meier S(at) of ``event_time``."""
+    """The "Success by <at> s" row: the cumulative incidence of success at ``at`` (by ``event_time``)."""
     return Metric(f"success_by_{at:g}s", f"Success by {at:g} s", "survival", "", True, event_time=event_time,
                   at=float(at))
 
@@ -175,8 +176,8 @@ class EvalTable:
                 f"the value is defined (times and gaps: episodes that merged/crossed; min TTC: episodes that "
                 f"closed in on an agent).")
         if any(m.kind == "survival" for m in self.metrics):
-            text += (f" Success by t: 1 - Kaplan–Meier survival of the time to merge/cross at t, episodes that "
-                     f"did not succeed (time limit, collision) censored at their end, log-log Greenwood {c} CI (at 0 "
+            text += (f" Success by t: cumulative incidence (Aalen–Johansen) of merging/crossing by t, a collision "
+                     f"a competing event, a time-out censored at its end; log-log delta-method {c} CI (at 0 "
                      f"or 100 %, where it has no width: Wilson over the episodes not censored before t); "
                      f"– where every episode ended before t; not in the paired tests.")
         if self.baselines:

@@ -414,23 +414,24 @@ def phi2_figure(results, dt: float = 0.1):
 
 def success_curve(curves: Mapping[str, Any], xlabel: str = "time to merge (s)",
                   marks: Sequence[float] = (), censor_ticks: bool = True):
-    """Success as a function of the time limit: one step curve per arm of
-    1 - S(t) (Kaplan–Meier survival of the time to merge / cross) with its
+    """Success as a function of the time limit: one step curve per arm of the
+    cumulative incidence of success F(t) (collisions a competing event) with its
     confidence band shaded.
 
     Args:
-        curves: {label: estimate}, each a ``KaplanMeier``
+        curves: {label: estimate}, each a ``CumulativeIncidence``
             (:mod:`torchprobe.evaluation.survival`: its ``step()`` gives ``x``,
-            ``survival``, ``lower``, ``upper``, the values from each x on), or a
-            mapping with those keys (optionally ``censored``: times to tick, and
-            ``n``).
+            ``incidence``, ``lower``, ``upper``, the values from each x on, and
+            ``complete``), or a mapping with those keys (optionally ``censored``:
+            times to tick, and ``n``). A ``KaplanMeier``'s step (``survival``
+            instead of ``incidence``) is drawn as 1 - S.
         xlabel: the time axis' label.
         marks: times [s] drawn as dotted vertical lines (the table's "success by" times).
         censor_ticks: a "|" on each curve at each censored episode's end.
 
-    A curve that reaches 100 % (every episode succeeded) is known from then on and
-    is drawn on to the end of the longest one. The band is Greenwood's as given:
-    it has no width where the estimate is 0 or 100 %.
+    A curve with nobody left at risk (every episode succeeded or collided) is
+    known from then on and is drawn on to the end of the longest one. The band
+    is the estimate's as given: it has no width where the estimate is 0 or 100 %.
     """
     if not curves:
         raise ValueError("curves: expected at least one arm")
@@ -441,10 +442,15 @@ def success_curve(curves: Mapping[str, Any], xlabel: str = "time to merge (s)",
     for (label, est), color in zip(curves.items(), _colors(len(curves))):
         step = steps[label]
         x = np.asarray(step["x"], dtype=float)
-        y = 1.0 - np.asarray(step["survival"], dtype=float)
-        lo = 1.0 - np.asarray(step["upper"], dtype=float)
-        hi = 1.0 - np.asarray(step["lower"], dtype=float)
-        if x.size and y[-1] == 1.0 and x[-1] < x_end:  # S = 0: nothing left to happen
+        if "incidence" in step:
+            y = np.asarray(step["incidence"], dtype=float)
+            lo, hi = np.asarray(step["lower"], dtype=float), np.asarray(step["upper"], dtype=float)
+            complete = bool(step.get("complete", False))
+        else:  # a Kaplan–Meier step: success by t = 1 - S
+            y = 1.0 - np.asarray(step["survival"], dtype=float)
+            lo, hi = 1.0 - np.asarray(step["upper"], dtype=float), 1.0 - np.asarray(step["lower"], dtype=float)
+            complete = bool(y.size and y[-1] == 1.0)
+        if x.size and complete and x[-1] < x_end:  # nothing left to happen
             x, y, lo, hi = (np.append(a, v) for a, v in ((x, x_end), (y, y[-1]), (lo, lo[-1]), (hi, hi[-1])))
         n = getattr(est, "n", None) if hasattr(est, "step") else est.get("n")
         ax.step(x, y, where="post", color=color, lw=1.6, label=label if n is None else f"{label} (n={n})")
@@ -459,7 +465,7 @@ def success_curve(curves: Mapping[str, Any], xlabel: str = "time to merge (s)",
     ax.set_xlim(left=0.0)
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel(xlabel)
-    ax.set_ylabel("success by t (1 − Kaplan–Meier)")
+    ax.set_ylabel("success by t (cumulative incidence)")
     ax.set_title("Success as a function of the time limit", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
