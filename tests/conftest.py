@@ -6,9 +6,17 @@ They are exposed as fixtures so that test modules do not import conftest.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
+
+# One thread per test process (and per process a test starts): the suite runs one
+# process per core (scripts/test.sh, pytest-xdist), and two threads per process on a
+# loaded 2-core machine ran many times slower than one.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+torch.set_num_threads(1)
 
 
 # --------------------------------------------------------------------------- numpy references

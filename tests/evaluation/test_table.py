@@ -98,7 +98,7 @@ def test_paired_tests_match_scipy(table, rows):
 
 
 def test_safety_rows(table, rows):
-    keys = [m.key for m in LANE_CHANGE_METRICS]
+    keys = [m.key for m in LANE_CHANGE_METRICS if not m.optional]  # optional: the estimator's, after these
     assert keys[-3:] == ["min_gap", "min_ttc", "safety_interventions"]
     assert [m.key for m in INTERSECTION_METRICS][-3:] == keys[-3:]
     for p in SUCCESSES:
@@ -121,7 +121,7 @@ def test_markdown_content_and_determinism(table, rows):
     for p in table.planners:
         assert p in md
     for m in LANE_CHANGE_METRICS:
-        assert m.label in md
+        assert (m.label in md) is (not m.optional)  # these rows have no estimator metrics
     lo, hi = stats.wilson_interval(19, 20)
     assert f"| 95.0 % [{100 * lo:.1f}, {100 * hi:.1f}] |" in md
     assert "95.0 % [76.4, 99.1]" in md
@@ -137,8 +137,9 @@ def test_markdown_content_and_determinism(table, rows):
 def test_csv_round_trip(table):
     parsed = list(csv.DictReader(io.StringIO(table.to_csv())))
     recs = table.records()
-    paired_metrics = [m for m in LANE_CHANGE_METRICS if m.kind != "survival"]  # success by t: no paired test
-    assert len(parsed) == len(recs) == 3 * len(LANE_CHANGE_METRICS) + 2 * len(paired_metrics)
+    shown = [m for m in LANE_CHANGE_METRICS if not m.optional]  # no estimator metrics in these rows
+    paired_metrics = [m for m in shown if m.kind != "survival"]  # success by t: no paired test
+    assert len(parsed) == len(recs) == 3 * len(shown) + 2 * len(paired_metrics)
     for got, want in zip(parsed, recs):
         for k, v in want.items():
             if v is None:
@@ -262,3 +263,16 @@ def test_success_by_rows_are_cumulative_incidences():
     assert inter.cell_text("a", INTERSECTION_METRICS[3]) == "–"
     with pytest.raises(ValueError, match="event_time"):
         Metric("x", "X", kind="survival")
+
+
+def test_estimator_rows_only_where_defined():
+    rows = [_timed("a", s, True, 8.0, 10.0) for s in range(3)] + [_timed("b", s, True, 9.0, 11.0) for s in range(3)]
+    keys = lambda t: [m.key for m in t.metrics]  # noqa: E731
+    plain = summarize(rows, LANE_CHANGE_METRICS, reference="a", resamples=R)
+    assert "classified" not in keys(plain) and "switch_delay" not in keys(plain)
+    for i, r in enumerate(rows):
+        r.update(classified=100.0 * (i % 2), brier=0.1 * i, log_loss=0.2, time_to_classify=1.0)
+    t = summarize(rows, LANE_CHANGE_METRICS, reference="a", resamples=R)
+    assert {"classified", "brier", "log_loss", "time_to_classify"} <= set(keys(t)) and "switch_delay" not in keys(t)
+    assert t.cells[("a", "classified")].mean == pytest.approx(100 / 3)
+    assert "| Types classified at merge (%) ↑ |" in t.to_markdown()

@@ -173,3 +173,21 @@ def test_annotated_frames_put_a_panel_under_each_frame():
     assert not np.array_equal(panel[0], panel[-1])  # the view follows the episode
     with pytest.raises(ValueError, match="frames"):
         annotated_frames(SimpleNamespace(trajectory={k: v for k, v in r.trajectory.items() if k != "frames"}))
+
+
+def test_estimator_figure(tmp_path):
+    """The reliability diagram's points are the bins' mean P and share defensive."""
+    p = np.array([0.05, 0.15, 0.15, 0.85, 0.95, 0.95])
+    y = np.array([False, False, True, True, True, False])
+    arms = {"probing": dict(p=p, y=y, t=np.arange(5) * 0.1, share=np.linspace(0.5, 0.9, 5)),
+            "no_probing": dict(p=np.zeros(0), y=np.zeros(0, bool), t=np.zeros(0), share=np.zeros(0))}
+    fig = figures.estimator_figure(arms)
+    cal, over = fig.axes
+    x, freq = cal.lines[1].get_data()  # lines[0]: the diagonal
+    np.testing.assert_allclose(x, [0.05, 0.15, 0.85, 0.95])
+    np.testing.assert_allclose(freq, [0.0, 0.5, 1.0, 0.5])
+    assert "Brier" in cal.get_legend().get_texts()[0].get_text()
+    np.testing.assert_allclose(over.lines[0].get_data()[1], 100 * np.linspace(0.5, 0.9, 5))
+    assert figures.save(fig, tmp_path / "estimator.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="at least one"):
+        figures.estimator_figure({})

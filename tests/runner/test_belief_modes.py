@@ -158,6 +158,7 @@ def test_next_belief_update_uses_the_predictors_probabilities(monkeypatch):
     """The planner gets belief-weighted mode probabilities; the belief's own next update
     must see the predictor's (else the belief enters its own update twice)."""
     import torchprobe.runner.closed_loop as cl
+    import torchprobe.runner.pipeline as pipeline  # the loop's predict -> belief -> plan
     from torchprobe.config import PlannerConfig
 
     seen = {}
@@ -166,7 +167,7 @@ def test_next_belief_update_uses_the_predictors_probabilities(monkeypatch):
         seen["predictor_probs"] = prediction.probs.clone()
         return torch.full_like(prediction.probs, 1.0 / prediction.probs.shape[-1])
 
-    monkeypatch.setattr(cl, "belief_mode_probs", uniform)
+    monkeypatch.setattr(pipeline, "belief_mode_probs", uniform)
     loop = cl.ClosedLoop("A.1", PlannerConfig(name="probing", iterations=2, guesses=("coast",)),
                          LoopConfig(predictor="glk", belief=BeliefConfig(num_particles=16), prefill_history=False,
                                     settle_time=None), record=False)
@@ -183,17 +184,18 @@ def test_closed_loop_belief_sees_its_own_observation_model(monkeypatch, observat
     """observation: speed_modes gives the belief update the five-mode observer's previous
     prediction and likelihoods; "prediction" the planner's (glk_speed, three modes)."""
     import torchprobe.runner.closed_loop as cl
+    import torchprobe.runner.pipeline as pipeline  # the loop's predict -> belief -> plan
     from torchprobe.config import PlannerConfig
 
     got = []
-    real = cl.update_belief
+    real = pipeline.update_belief
 
     def spy(belief, prediction, *args, **kw):
         mode_ll = args[7]  # (agents, path, observed, seen, cfg, objective, generators, mode_ll, mask)
         got.append((prediction.probs.shape[-1], mode_ll.shape[-1]))
         return real(belief, prediction, *args, **kw)
 
-    monkeypatch.setattr(cl, "update_belief", spy)
+    monkeypatch.setattr(pipeline, "update_belief", spy)
     loop = cl.ClosedLoop("B.1", PlannerConfig(name="probing", iterations=2, guesses=("coast",)),
                          LoopConfig(belief=BeliefConfig(num_particles=16, observation=observation),
                                     prefill_history=False, settle_time=None), record=False)

@@ -321,6 +321,12 @@ class LaneChangeEnv(SceneEnv):
     def goal_reached(self, info: dict) -> bool:
         return bool(info["in_target_lane"])
 
+    def type_threshold(self) -> float:
+        """The midpoint of the defensive and aggressive drivers' mean φ₂ (0.425)."""
+        r = self.scene.randomization
+        d, a = (r.phi_defensive, r.phi_aggressive) if r is not None else (PHI_DEFENSIVE, PHI_AGGRESSIVE)
+        return 0.5 * (float(d[1]) + float(a[1]))
+
     def make_scene(cls, name: str) -> LaneChangeConfig:
         return lane_change_scene(name)
 
@@ -378,6 +384,7 @@ class LaneChangeEnv(SceneEnv):
         sw = self.scene.switch
         if sw is not None and self.step_count == sw.step:
             self.agents[sw.agent].phi = sw.phi
+            self._defensive[sw.agent] = sw.phi[1] > sw.phi[0]  # the class in force, as info reports it
 
     def _simulate(self, action=None) -> None:
         super()._simulate(action)

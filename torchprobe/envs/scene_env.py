@@ -134,6 +134,12 @@ class SceneEnv(AbstractEnv):
         """Whether ``info`` (of reset / step) says the ego has reached its goal."""
         raise NotImplementedError
 
+    def type_threshold(self) -> Optional[float]:
+        """The φ₂ that separates defensive from aggressive drivers (for the belief's
+        P(defensive), :mod:`torchprobe.runner.estimation`), or None: the scene's
+        drivers have no types."""
+        return None
+
     def action_from_controls(self, acceleration: float, yaw_rate: float) -> np.ndarray:
         """The normalised action that gives the ego this acceleration [m/s²] and yaw rate [rad/s].
 

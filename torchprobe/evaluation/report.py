@@ -47,6 +47,22 @@ def success_curves(cfg: EvalConfig, rows: list[dict]) -> dict:
                            labels=[a.label for a in cfg.arms if a.label in present])
 
 
+def estimator_arms(cfg: EvalConfig, rows: list[dict]) -> dict:
+    """{arm label: dict(p, y, t, share)} for :func:`figures.estimator_figure`, the
+    arms whose episodes have drivers with types (none in the intersection)."""
+    from ..runner import estimation
+
+    out = {}
+    for a in cfg.arms:
+        mine = [r for r in rows if cfg.row_label(r) == a.label]
+        p, y = estimation.merge_step_pairs(mine)
+        if p.size:
+            dt = float(mine[0].get("dt") or 0.1)
+            t, share, _ = estimation.classification_over_time(mine, dt)
+            out[a.label] = dict(p=p, y=y, t=t, share=share)
+    return out
+
+
 def _log_figure(log_dir: Path, tag: str, fig) -> None:
     """``fig`` as ``tag`` in the dashboard's root run (an event file of its own
     beside write_dashboard's: TensorBoard reads every file of a run folder)."""
@@ -92,6 +108,11 @@ def write_eval_report(cfg: EvalConfig, folder: Path, rows: list[dict], table, ph
                 fig = figures.success_curve(curves, xlabel=EVENT_TIME[cfg.metrics][1], marks=survival.SUCCESS_BY_S)
                 _log_figure(folder / "tensorboard", "eval/success_curve", fig)
                 files.append(figures.save(fig, folder / "figures" / "success_curve.png"))
+            arms = estimator_arms(cfg, rows)
+            if arms:
+                fig = figures.estimator_figure(arms)
+                _log_figure(folder / "tensorboard", "eval/estimator", fig)
+                files.append(figures.save(fig, folder / "figures" / "estimator.png"))
             for r in samples:
                 stem = f"{cfg.row_label(r).replace('/', '_')}_seed{r.seed}"
                 files.append(figures.save(figures.trajectory_plot(r), folder / "figures" / f"trajectory_{stem}.png"))

@@ -33,7 +33,9 @@ class Metric:
     "survival": the cumulative incidence of success F(``at``) of the row key
     ``event_time`` (collisions competing, other episodes censored at ``duration``), in %,
     with no paired test. higher_is_better: None where neither direction is
-    better; digits: decimals of a mean cell."""
+    better; digits: decimals of a mean cell; optional: the row is left out where
+    no episode defines the value (a switch delay without a switching driver,
+    result lines written before the metric existed)."""
 
     key: str
     label: str
@@ -43,6 +45,7 @@ class Metric:
     digits: int = 2
     event_time: Optional[str] = None  # kind "survival": time_to_merge / time_to_cross
     at: Optional[float] = None  # kind "survival": [s]
+    optional: bool = False
 
     def __post_init__(self):
         if self.kind not in ("rate", "mean", "survival"):
@@ -76,13 +79,21 @@ def success_by_metric(event_time: str, at: float) -> Metric:
                   at=float(at))
 
 
+# how well the belief reads the drivers' types at the merge step (runner/estimation.py)
+_ESTIMATOR = tuple(Metric(*a, optional=True) for a in (
+    ("classified", "Types classified at merge", "mean", "%", True, 1),
+    ("brier", "Brier score of P(defensive)", "mean", "", False, 3),
+    ("log_loss", "Log-loss of P(defensive)", "mean", "", False, 3),
+    ("time_to_classify", "Time to classify", "mean", "s", False),
+    ("switch_delay", "Switch detection delay", "mean", "s", False)))
+
 LANE_CHANGE_METRICS: tuple[Metric, ...] = (
     _SUCCESS, _COLLISION,
     Metric("time_to_merge", "Time to merge", "mean", "s", False),
     *(success_by_metric("time_to_merge", t) for t in survival.SUCCESS_BY_S),
     Metric("gap_ahead", "Gap to vehicle ahead", "mean", "m", True),
     Metric("gap_behind", "Gap to vehicle behind", "mean", "m", True),
-    _SPEED, _JERK, _ANG_JERK, *_SAFETY,
+    _SPEED, _JERK, _ANG_JERK, *_SAFETY, *_ESTIMATOR,
 )
 INTERSECTION_METRICS: tuple[Metric, ...] = (
     _SUCCESS, _COLLISION,
@@ -307,6 +318,7 @@ def summarize(rows: Iterable[Mapping], metrics: Sequence[Metric] = LANE_CHANGE_M
                                      else stats.mean_summary(vals, **kw))
             except (TypeError, ValueError) as e:  # say which cell the bad value is in
                 raise ValueError(f"metric {m.key!r} of planner {p!r}: {e}") from e
+    metrics = [m for m in metrics if not m.optional or any(getattr(cells[(p, m.key)], "n", 0) for p in cols)]
     paired: dict[tuple[str, str], stats.PairedTest] = {}
     unmatched: dict[str, tuple[int, int]] = {}
     if reference in cols and len(cols) > 1:

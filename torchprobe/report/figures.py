@@ -470,3 +470,55 @@ def success_curve(curves: Mapping[str, Any], xlabel: str = "time to merge (s)",
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     return fig
+
+
+# --------------------------------------------------------------------------- the estimator
+
+
+def estimator_figure(arms: Mapping[str, Mapping[str, Any]], bins: int = 10):
+    """How well the belief reads the drivers' types, per arm: a reliability diagram
+    of P(defensive) at the merge step (left: the share of drivers that were
+    defensive against the mean P(defensive) in each of ``bins`` equal-width bins,
+    the marker's area the bin's count; the diagonal is a calibrated belief), and
+    the share classified correctly over time (right).
+
+    Args:
+        arms: {label: dict(p=(k,), y=(k,) bool, t=(S,), share=(S,))}, from
+            :func:`torchprobe.runner.estimation.merge_step_pairs` and
+            :func:`~torchprobe.runner.estimation.classification_over_time`.
+    """
+    if not arms:
+        raise ValueError("arms: expected at least one arm")
+    fig = _figure((10.0, 4.0))
+    cal, over = fig.subplots(1, 2)
+    cal.plot([0, 1], [0, 1], color="0.6", ls="--", lw=1.0)
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    for (label, a), color in zip(arms.items(), _colors(len(arms))):
+        p, y = np.asarray(a["p"], float), np.asarray(a["y"], bool)
+        if p.size:
+            idx = np.clip(np.digitize(p, edges[1:-1]), 0, bins - 1)
+            n = np.bincount(idx, minlength=bins)
+            keep = n > 0
+            mean_p = np.bincount(idx, weights=p, minlength=bins)[keep] / n[keep]
+            freq = np.bincount(idx, weights=y.astype(float), minlength=bins)[keep] / n[keep]
+            brier = float(np.mean((p - y) ** 2))
+            cal.plot(mean_p, freq, "-", color=color, lw=1.2, label=f"{label} (Brier {brier:.3f}, n={p.size})")
+            cal.scatter(mean_p, freq, s=12 + 200 * n[keep] / n.max(), color=color, alpha=0.7, lw=0)
+        t, share = np.asarray(a["t"], float), np.asarray(a["share"], float)
+        if t.size:
+            over.plot(t, 100.0 * share, color=color, lw=1.4, label=label)
+    cal.set_xlim(-0.02, 1.02)
+    cal.set_ylim(-0.02, 1.02)
+    cal.set_xlabel("P(defensive) at the merge step")
+    cal.set_ylabel("share defensive")
+    cal.set_title("Calibration", fontsize=10)
+    cal.grid(alpha=0.3)
+    cal.legend(fontsize=7, loc="upper left")
+    over.axhline(50.0, color="0.6", ls=":", lw=0.9)
+    over.set_ylim(0, 102)
+    over.set_xlabel("time (s)")
+    over.set_ylabel("drivers classified correctly (%)")
+    over.set_title("Classification over time (episodes still running)", fontsize=10)
+    over.grid(alpha=0.3)
+    over.legend(fontsize=7, loc="lower right")
+    return fig

@@ -16,6 +16,9 @@ phi2 safety, phi3 path weight):
   min_ttc are the body gap and time to collision of
   :mod:`torchprobe.runner.metrics`),
   ``eval/success_rate`` / ``eval/collision_rate`` over the episodes so far;
+  ``belief/classified``, ``belief/brier``, ``belief/log_loss``,
+  ``belief/time_to_classify``, ``belief/switch_delay`` (the estimator's
+  metrics, :mod:`torchprobe.runner.estimation`);
   figures ``eval/trajectory/{ep}``; videos ``eval/video/{ep}`` (animated GIF)
   and ``eval/video/{ep}/frames`` (a few still frames); with ``table_rows`` in
   the root run ``eval/table`` (text) and ``eval/metric_bars`` (figure).
@@ -27,6 +30,7 @@ phi2 safety, phi3 path weight):
   ``planner/safety_intervened/{ep}``, ``planner/info/vehicle{n}/{ep}``.
 - ``belief/vehicle{n}/phi{d}/{ep}`` weighted particle histograms per step,
   ``belief/phi_hat/vehicle{n}/phi{d}/{ep}`` posterior means per step,
+  ``belief/p_defensive/vehicle{n}/{ep}`` the belief's P(defensive) per step,
   ``belief/phi2/{ep}`` (paper Fig. 4); per episode ``belief/final_phi2/vehicle{n}``
   and ``belief/phi2_abs_error/vehicle{n}``.
 - ``predictor/risk/{ep}`` (paper Fig. 2), ``predictor/probs/vehicle{n}/mode{k}/{ep}``.
@@ -59,6 +63,8 @@ from . import video as _video
 EVAL_SCALARS = ("success", "collision", "time_to_merge", "time_to_cross", "gap_ahead", "gap_behind",
                 "mean_speed", "mean_jerk", "mean_angular_jerk", "min_distance", "min_gap", "min_ttc", "duration")
 PLANNER_SCALARS = ("fallbacks", "safety_interventions", "constraint_violation", "planner_ms")
+#: the estimator's per-episode metrics (runner/estimation.py), as ``belief/{key}``
+BELIEF_SCALARS = ("classified", "brier", "log_loss", "time_to_classify", "switch_delay")
 HPARAM_METRICS = ("time_to_merge", "time_to_cross", "gap_ahead", "gap_behind", "mean_speed", "mean_jerk",
                   "mean_angular_jerk", "min_distance", "min_gap", "min_ttc", "fallbacks", "safety_interventions",
                   "constraint_violation", "planner_ms")
@@ -104,6 +110,7 @@ def step_layout(episodes: Sequence[str]) -> dict:
         layout[f"per step: {ep}"] = {
             "acceleration [m/s²] and yaw rate [rad/s]": ["Multiline", [rf"^planner/a/{e}$", rf"^planner/omega/{e}$"]],
             "φ̂₂ (safety weight) per vehicle": ["Multiline", [rf"^belief/phi_hat/vehicle\d+/phi2/{e}$"]],
+            "P(defensive) per vehicle": ["Multiline", [rf"^belief/p_defensive/vehicle\d+/{e}$"]],
             "information gain per vehicle": ["Multiline", [rf"^planner/info/vehicle\d+/{e}$"]],
             "mode probabilities": ["Multiline", [rf"^predictor/probs/vehicle\d+/mode\d+/{e}$"]],
             "candidate reference": ["Multiline", [rf"^planner/candidate/{e}$"]],
@@ -113,6 +120,8 @@ def step_layout(episodes: Sequence[str]) -> dict:
     layout["per episode"] = {
         "success and collision rate": ["Multiline", [r"^eval/success_rate$", r"^eval/collision_rate$"]],
         "time to merge / cross [s]": ["Multiline", [r"^eval/time_to_merge$", r"^eval/time_to_cross$"]],
+        "drivers' types: classified at merge [%]": ["Multiline", [r"^belief/classified$"]],
+        "Brier score and log-loss of P(defensive)": ["Multiline", [r"^belief/brier$", r"^belief/log_loss$"]],
         "least gap [m]": ["Multiline", [r"^eval/min_gap$", r"^eval/min_distance$"]],
     }
     return layout
@@ -232,6 +241,10 @@ def _log_episodes(w, results: Sequence) -> None:
             v = _finite(getattr(r, k, None))
             if v is not None:
                 w.add_scalar(f"planner/{k}", v, idx)
+        for k in BELIEF_SCALARS:
+            v = _finite(getattr(r, k, None))
+            if v is not None:
+                w.add_scalar(f"belief/{k}", v, idx)
         ms = _finite(r.planner_ms)
         if ms is not None:
             w.add_scalar("timing/planner_ms", ms, idx)
@@ -290,6 +303,10 @@ def _log_steps(w, r, ep: str, hist_every: Optional[int], figures) -> None:
     phi = np.asarray(r.phi_mean, dtype=float)
     for (s, i, d), v in np.ndenumerate(phi):
         w.add_scalar(f"belief/phi_hat/vehicle{i + 1}/phi{d + 1}/{ep}", v, s)
+    p_def = np.asarray(getattr(r, "p_defensive", np.zeros((0, 0))), dtype=float)
+    if p_def.ndim == 2:
+        for (s, i), v in np.ndenumerate(p_def):
+            w.add_scalar(f"belief/p_defensive/vehicle{i + 1}/{ep}", v, s)
     parts, logw = traj.get("particles"), traj.get("log_weights")
     if parts is not None and logw is not None:
         parts, logw = np.asarray(parts, dtype=float), np.asarray(logw, dtype=float)

@@ -35,7 +35,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Optional, Sequence
 
 import numpy as np
@@ -48,6 +48,7 @@ from ..observation import AgentLanes, SceneObservation
 from ..planner import Planner
 from ..predictors import Predictor, make_predictor
 from .config import LoopConfig
+from .estimation import ESTIMATOR_KEYS, defensive_probability, estimator_metrics
 from .metrics import EpisodeResult, episode_metrics
 from .pipeline import PlanningPipeline, PlanStep, RowState, take_rows
 from .reference import build_reference, candidate_costs, unused_candidate_costs
@@ -103,6 +104,9 @@ class _Episode:
     extra: dict
     agent_phi: np.ndarray
     agent_defensive: np.ndarray
+    threshold: Optional[float] = None  # φ₂ between the drivers' types (None: no types)
+    p_def: list = field(default_factory=list)  # P(defensive) (N,) per step
+    defensive: list = field(default_factory=list)  # the true types (N,) per step
     steps: int = 0
     done: bool = False
     terminated: bool = False
@@ -222,7 +226,7 @@ class ClosedLoop:
                 ego=[], agents=[], in_lane=[], crashed=[], controls=[], fell_back=[], safety_intervened=[],
                 candidate=[], info=[], violation=[], phi=[], extra={k: [] for k in _RECORDED},
                 agent_phi=np.array(info["agent_phi"]), agent_defensive=np.array(info["agent_defensive"]),
-                route=route)
+                route=route, threshold=u.type_threshold())
             self._record_info(ep, info, N, u.goal_reached(info))
             if self.prefill_history:
                 ep.history.record_env(u)
@@ -257,6 +261,10 @@ class ClosedLoop:
         ep.in_lane.append(goal)  # in the target lane (lane change) or across (intersection)
         ep.crashed.append(bool(info["crashed"]))
         ep.agent_phi = np.array(info["agent_phi"])
+        dfn = np.zeros(N, dtype=bool)
+        d = np.asarray(info["agent_defensive"], dtype=bool).reshape(-1)
+        dfn[: d.shape[0]] = d
+        ep.defensive.append(dfn)
 
     # ------------------------------------------------------------------ one control step
 
@@ -313,8 +321,12 @@ class ClosedLoop:
         rows = self.rows
         self.pipeline.update(rows, obs, pred, [ep.generator for ep in eps], vehicle_length=eps[0].vehicle_length)
         mean = self.pipeline.belief_mean(rows)
+        thr = [math.nan if ep.threshold is None else ep.threshold for ep in eps]
+        p_def = defensive_probability(rows.belief, torch.tensor(thr, dtype=self.dtype, device=self.device))
+        p_def = p_def.detach().cpu().double().numpy()
         for i, ep in enumerate(eps):
             ep.phi.append(mean[i].detach().cpu().double().numpy())
+            ep.p_def.append(p_def[i])
             if self.record:
                 ep.extra["particles"].append(rows.belief.particles[i].detach().cpu().numpy())
                 ep.extra["log_weights"].append(rows.belief.log_weights[i].detach().cpu().numpy())
@@ -430,6 +442,11 @@ class ClosedLoop:
                                 ep.lane_y, ep.lane_width, ep.vehicle_length, goal="cross" if ep.route is not None
                                 else "merge")
             phi = np.stack(ep.phi)[:, : ep.num_agents] if ep.phi else np.zeros((0, ep.num_agents, 3))
+            n = ep.num_agents
+            p_def = np.stack(ep.p_def)[:, :n] if ep.p_def else np.zeros((0, n))
+            truth = np.stack(ep.defensive)[: len(p_def), :n]
+            est = (estimator_metrics(p_def, truth, m["merge_step"], self.objective.dt) if ep.threshold is not None
+                   else dict.fromkeys(ESTIMATOR_KEYS, math.nan))
             ranking = [int(i) for i in np.argsort(-phi[-1, :, 1], kind="stable")] if len(phi) else []
             traj = None
             if self.record:
@@ -460,6 +477,8 @@ class ClosedLoop:
                 agent_phi=ep.agent_phi, agent_defensive=ep.agent_defensive, phi_mean=phi, phi2_ranking=ranking,
                 candidate=np.array(ep.candidate, dtype=int), dt=self.objective.dt, target_lane_y=ep.lane_y,
                 origin_lane_y=ep.origin_y, lane_width=ep.lane_width, batch_id=self.batch_id,
+                p_defensive=np.round(p_def, 4) if ep.threshold is not None else np.zeros((0, n)),  # 4: results lines
+                defensive=truth if ep.threshold is not None else np.zeros((0, n), dtype=bool), **est,
                 timing={k: round(v, 6) for k, v in self._timing.items()}, trajectory=traj))
         return out
 

@@ -210,6 +210,11 @@ class EpisodeResult:
             update at each step (step 0: the prior).
         phi2_ranking: agent indices sorted by the final posterior φ₂, highest first
             (real agents only).
+        p_defensive: (S+1, N) the belief's P(defensive) per agent after each update,
+            defensive: (S+1, N) the true types then (both empty in scenes without
+            types); classified [%], brier, log_loss, time_to_classify [s],
+            switch_delay [s]: the estimator's metrics (:mod:`.estimation`; NaN
+            without types).
         candidate: (S,) index of the reference candidate the planner chose each step
             (see :mod:`torchprobe.runner.reference`).
         time_to_cross: [s] intersection scenes: time of the first step across (NaN
@@ -267,6 +272,13 @@ class EpisodeResult:
     min_gap: float = math.nan
     min_ttc: float = math.nan
     safety_interventions: int = 0
+    p_defensive: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    defensive: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))
+    classified: float = math.nan
+    brier: float = math.nan
+    log_loss: float = math.nan
+    time_to_classify: float = math.nan
+    switch_delay: float = math.nan
     batch_id: str = ""
     timing: dict = field(default_factory=dict)
     trajectory: Optional[dict] = field(default=None, repr=False)
@@ -291,7 +303,8 @@ class EpisodeResult:
 
 
 #: EpisodeResult fields held as numpy arrays (lists in a results line).
-_ARRAY_FIELDS = {"agent_phi": float, "agent_defensive": bool, "phi_mean": float, "candidate": int}
+_ARRAY_FIELDS = {"agent_phi": float, "agent_defensive": bool, "phi_mean": float, "candidate": int,
+                 "p_defensive": float, "defensive": bool}
 
 
 def result_from_dict(d: dict) -> EpisodeResult:
