@@ -80,9 +80,12 @@ def test_a2_merges_ahead_of_the_defensive_middle_vehicle(outcome):
 def test_b2_belief_detects_the_switch():
     """Paper Fig. 4b: vehicle 1's φ̂₂ tracks its switch to aggressive at 7 s (detected
     at about 7.7 s there). Detected = classified on the other side of the midpoint
-    between the two types' φ₂ (0.25 / 0.6) within 1 s, having fallen by 0.2 at least."""
+    between the two types' φ₂ (0.25 / 0.6) within 1 s, having fallen by 0.2 at least.
+    On seeds 0-2 the belief's P(defensive) reads the switch within the paper's 0.7 s."""
     cfg = PlannerConfig(name="probing", guesses=("warm", "coast"))
-    r = run_episodes("B.2", cfg, seeds=[0], max_steps=90, loop=LoopConfig(settle_time=None), record=False)[0]
+    rs = run_episodes("B.2", cfg, seeds=[0, 1, 2], max_steps=90, loop=LoopConfig(settle_time=None), record=False)
+    assert all(x.switch_delay <= 0.7 + 1e-9 for x in rs), [x.switch_delay for x in rs]
+    r = rs[0]
     phi2 = r.phi_mean[:, 0, 1]
     mid = 0.5 * (0.25 + 0.6)
     before, after = phi2[69], phi2[70:81]  # the driver decides with the new φ from step 70 on
