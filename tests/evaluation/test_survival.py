@@ -156,6 +156,27 @@ def test_without_censoring_it_is_the_empirical_share_with_binomial_variance():
     assert ci.complete and ci.defined_at(1e3) and ci.success_at(1e3)[0] == pytest.approx(np.mean(o == SUCCESS))
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_the_two_incidences_add_up_to_one_minus_overall_kaplan_meier(seed):
+    """F_success(t) + F_collision(t) = 1 - S(t), S the Kaplan–Meier estimate of "no
+    event of either kind yet" (an identity of the Aalen–Johansen estimator); F is
+    non-decreasing and within its band."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(5, 60))
+    t = np.round(rng.uniform(0, 20, n), 1)
+    o = rng.choice([CENSORED, SUCCESS, COLLISION], size=n)
+    if not (o != CENSORED).any():
+        o[0] = SUCCESS
+    f1 = cumulative_incidence(t, o)
+    f2 = cumulative_incidence(t, np.where(o == SUCCESS, COLLISION, np.where(o == COLLISION, SUCCESS, o)))
+    km = kaplan_meier(t, o != CENSORED)
+    for x in np.unique(np.concatenate([t, [0.0, 25.0]])):
+        if km.defined_at(x):
+            assert f1.success_at(x)[0] + f2.success_at(x)[0] == pytest.approx(1 - km.survival_at(x)[0], abs=1e-12)
+    assert np.all(np.diff(f1.incidence) >= -1e-15) and np.all((f1.lower <= f1.incidence + 1e-15)
+                                                              & (f1.incidence <= f1.upper + 1e-15))
+
+
 def test_band_covers_the_true_incidence():
     """Exponential success (rate 1) and collision (rate 0.5) times, uniform censoring:
     the true F(t) = (2/3)(1 - e^{-1.5 t}). 400 samples of 80: the 95 % log-log band
