@@ -74,6 +74,16 @@ def test_reference_frame_for_routes_in_any_direction():
 # --------------------------------------------------------------------------- stock envs
 
 
+def test_stock_roundabout_makes_without_a_deprecation_warning():
+    """torchprobe/roundabout-v0 mirrors highway-env's roundabout-v0; gymnasium's "v1 is
+    newer" warning does not apply to it and is not shown."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        make_stock_env("roundabout-v0").close()
+
+
 def test_stock_config_keeps_an_envs_own_continuous_action():
     assert stock_config("highway-v0")["action"] == {"type": "ContinuousAction"}
     own = stock_config("intersection-v1")["action"]

@@ -29,6 +29,7 @@ Example:
 from __future__ import annotations
 
 import importlib
+import warnings
 from typing import Any, Optional
 
 import gymnasium
@@ -143,8 +144,11 @@ def make_stock_env(env_id: str, render_mode: Optional[str] = None, dynamical: Op
     """``gymnasium.make`` a stock env with :func:`stock_config` (the fixed class for
     the roundabouts and merges)."""
     register_stock_envs()
-    return gymnasium.make(resolve_id(env_id), config=stock_config(env_id, dynamical, **overrides),
-                          render_mode=render_mode)
+    with warnings.catch_warnings():
+        # torchprobe/roundabout-v0 mirrors highway-env's roundabout-v0, which v1 does not replace
+        warnings.filterwarnings("ignore", message=r".*torchprobe/\S+-v\d+ is out of date", category=DeprecationWarning)
+        return gymnasium.make(resolve_id(env_id), config=stock_config(env_id, dynamical, **overrides),
+                              render_mode=render_mode)
 
 
 register_stock_envs()
