@@ -69,4 +69,3 @@ def test_reset_restarts_the_controller():
 def test_controller_or_its_arguments_not_both():
     with pytest.raises(ValueError, match="controller"):
         ProbingWrapper(make_stock_env("highway-v0"), FAST, controller=ProbingController(FAST))
-
