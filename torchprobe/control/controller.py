@@ -317,7 +317,6 @@ class ProbingController:
                                          dtype=self.dtype, device=self.device)
         self.observer: Optional[Predictor] = self.pipeline.observer
         self._ref_cfg = ReferenceConfig(progress_weight=base.progress_weight, switch_cost=base.switch_cost)
-        self._fallback_decel = self.pipeline.fallback_decel
         self._road = None
         self.rows: Optional[RowState] = None
         self.last: Optional[ControlStep] = None
@@ -395,8 +394,8 @@ class ProbingController:
                 raise
             reason = f"{type(e).__name__}: {e}"
             self._warn(type(e).__name__, f"act() failed, braking: {reason}")
-            action = braking_action(u, self._fallback_decel)
-            self.last = ControlStep(action=action, controls=np.array([-self._fallback_decel, 0.0]), fell_back=True,
+            action = braking_action(u, self.pipeline.fallback_decel)
+            self.last = ControlStep(action=action, controls=np.array([-self.pipeline.fallback_decel, 0.0]), fell_back=True,
                                     fallback_reason=reason, agents=list(self._slots),
                                     progress=self.route.progress if self.route is not None else 0.0)
             self.rows.forget_plan()  # start afresh: nothing was planned
@@ -477,7 +476,7 @@ class ProbingController:
         a, w = (float(x) for x in step.controls[0, 0].cpu().double())
         action = action_from_controls(u, a, w)
         if not np.all(np.isfinite(action)):
-            action, a, w = braking_action(u, self._fallback_decel), -self._fallback_decel, 0.0
+            action, a, w = braking_action(u, self.pipeline.fallback_decel), -self.pipeline.fallback_decel, 0.0
             reason = "non-finite action, braking"
         si = result.diagnostics.safety_intervened
         pipe.commit(rows, step)

@@ -4,9 +4,10 @@ the probing planner, and ``info["torchprobe"]`` says what it did.
 Why a wrapper: the rest of a gymnasium pipeline (``RecordEpisodeStatistics``,
 ``RecordVideo``, a user's logging wrapper) then runs unchanged around a
 planner-driven env; they pass the action on, so ``None`` stands for the
-planner's (``step()`` alone works on the wrapper itself). Given an action, ``step(action)`` applies it instead and the
-planner runs in shadow mode: it still tracks the agents and updates its belief,
-and reports what it would have done (to compare a human or RL policy with it).
+planner's (``step()`` alone works on the wrapper itself). Given an action,
+``step(action)`` applies it instead and the planner runs in shadow mode: it
+still tracks the agents and updates its belief, and reports what it would have
+done (to compare a human or RL policy with it).
 In shadow mode the belief scores the drivers against the ego's *planned* path
 from where the ego actually is, not the path the given actions drive.
 """

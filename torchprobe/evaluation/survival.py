@@ -59,8 +59,56 @@ def _z(confidence: float) -> float:
     return float(norm.ppf(0.5 + 0.5 * confidence))
 
 
+def _inputs(durations: Iterable[float], labels: Iterable, dtype, name: str, confidence: float,
+            method: str) -> tuple[float, np.ndarray, np.ndarray]:
+    """(z of ``confidence``, durations (n,) float64, ``labels`` (n,) as ``dtype``),
+    checked: a known band ``method``, equal lengths, durations finite and >= 0."""
+    if method not in CI_METHODS:
+        raise ValueError(f"method must be one of {CI_METHODS}, got {method!r}")
+    z = _z(confidence)
+    t = np.asarray(list(durations), dtype=np.float64).reshape(-1)
+    lab = np.asarray(list(labels), dtype=dtype).reshape(-1)
+    if t.shape != lab.shape:
+        raise ValueError(f"durations and {name} differ in length: {t.size} vs {lab.size}")
+    if t.size and not (np.isfinite(t).all() and (t >= 0).all()):
+        raise ValueError("durations must be finite and >= 0")
+    return z, t, lab
+
+
+class _StepEstimate:
+    """What a step-function estimate over ``times`` (K,) shares: where it is
+    known, and its plotting grid. Needs ``times``, ``survival`` (the probability
+    that nothing has happened yet, just after each time), ``n`` and ``max_time``."""
+
+    @property
+    def complete(self) -> bool:
+        """Nobody is left at risk after the last event: the estimate is known from then on."""
+        return bool(self.times.size and self.survival[-1] == 0.0)
+
+    def _index(self, t: float) -> int:
+        """Index of the last event time <= t (-1: before the first)."""
+        return int(np.searchsorted(self.times, t, side="right")) - 1
+
+    def defined_at(self, t: float) -> bool:
+        """Whether the estimate at t is known: t within the follow-up, or :attr:`complete`."""
+        if self.n == 0 or not math.isfinite(t):
+            return False
+        return t <= self.max_time or self.complete
+
+    def _step_x(self) -> np.ndarray:
+        """(K+2,) 0, the event times, then max_time (or the last event time)."""
+        end = self.max_time if math.isfinite(self.max_time) else 0.0
+        last = self.times[-1] if self.times.size else 0.0
+        return np.concatenate([[0.0], self.times, [max(end, last)]])
+
+
+def _padded(a: np.ndarray, start: float) -> np.ndarray:
+    """``a`` (K,) on the :meth:`_StepEstimate._step_x` grid: ``start`` first, its last value repeated."""
+    return np.concatenate([[start], a, a[-1:] if a.size else [start]])
+
+
 @dataclass(frozen=True)
-class KaplanMeier:
+class KaplanMeier(_StepEstimate):
     """A product-limit estimate (see the module docstring).
 
     times (K,): the distinct event times, increasing; at_risk (K,), events (K,):
@@ -83,18 +131,6 @@ class KaplanMeier:
     censored: np.ndarray
     confidence: float = 0.95
     method: str = "log-log"
-
-    def _index(self, t: float) -> int:
-        """Index of the last event time <= t (-1: before the first)."""
-        return int(np.searchsorted(self.times, t, side="right")) - 1
-
-    def defined_at(self, t: float) -> bool:
-        """Whether S(t) is estimable: t within the follow-up, or S already 0."""
-        if self.n == 0 or not math.isfinite(t):
-            return False
-        if t <= self.max_time:
-            return True
-        return bool(self.times.size and self.survival[-1] == 0.0)
 
     def survival_at(self, t: float) -> tuple[float, float, float]:
         """(S(t), lower, upper); (1, 1, 1) before the first event; NaNs where not
@@ -120,11 +156,8 @@ class KaplanMeier:
         """The step function for plotting: ``x`` (K+2,) 0, the event times, then
         max_time (or the last event time); ``survival`` / ``lower`` / ``upper``
         (K+2,) the values from each x on (to be drawn ``where="post"``)."""
-        end = self.max_time if math.isfinite(self.max_time) else 0.0
-        last = self.times[-1] if self.times.size else 0.0
-        x = np.concatenate([[0.0], self.times, [max(end, last)]])
-        pad = (lambda a: np.concatenate([[1.0], a, a[-1:] if a.size else [1.0]]))
-        return dict(x=x, survival=pad(self.survival), lower=pad(self.lower), upper=pad(self.upper))
+        return dict(x=self._step_x(), survival=_padded(self.survival, 1.0), lower=_padded(self.lower, 1.0),
+                    upper=_padded(self.upper, 1.0))
 
 
 def kaplan_meier(durations: Iterable[float], observed: Iterable[bool], confidence: float = 0.95,
@@ -132,15 +165,7 @@ def kaplan_meier(durations: Iterable[float], observed: Iterable[bool], confidenc
     """The Kaplan–Meier estimate of durations (n,) (finite, >= 0) of which
     ``observed`` (n,) are events and the rest right-censored; ``method`` of the
     confidence band: "log-log" (default) or "linear" (see the module docstring)."""
-    if method not in CI_METHODS:
-        raise ValueError(f"method must be one of {CI_METHODS}, got {method!r}")
-    z = _z(confidence)
-    t = np.asarray(list(durations), dtype=np.float64).reshape(-1)
-    e = np.asarray(list(observed), dtype=bool).reshape(-1)
-    if t.shape != e.shape:
-        raise ValueError(f"durations and observed differ in length: {t.size} vs {e.size}")
-    if t.size and not (np.isfinite(t).all() and (t >= 0).all()):
-        raise ValueError("durations must be finite and >= 0")
+    z, t, e = _inputs(durations, observed, bool, "observed", confidence, method)
     times = np.unique(t[e])
     at_risk = (t[None, :] >= times[:, None]).sum(1)
     events = (e[None, :] & (t[None, :] == times[:, None])).sum(1)
@@ -166,7 +191,7 @@ def kaplan_meier(durations: Iterable[float], observed: Iterable[bool], confidenc
 
 
 @dataclass(frozen=True)
-class CumulativeIncidence:
+class CumulativeIncidence(_StepEstimate):
     """An Aalen–Johansen estimate of the cumulative incidence of success (see the
     module docstring).
 
@@ -195,19 +220,6 @@ class CumulativeIncidence:
     confidence: float = 0.95
     method: str = "log-log"
 
-    @property
-    def complete(self) -> bool:
-        return bool(self.times.size and self.survival[-1] == 0.0)
-
-    def _index(self, t: float) -> int:
-        return int(np.searchsorted(self.times, t, side="right")) - 1
-
-    def defined_at(self, t: float) -> bool:
-        """Whether F(t) is estimable: t within the follow-up, or nobody left at risk."""
-        if self.n == 0 or not math.isfinite(t):
-            return False
-        return t <= self.max_time or self.complete
-
     def success_at(self, t: float) -> tuple[float, float, float]:
         """(F(t), lower, upper): the estimated share that succeeded by t; (0, 0, 0)
         before the first event; NaNs where not :meth:`defined_at`."""
@@ -226,12 +238,8 @@ class CumulativeIncidence:
         """The step function for plotting: ``x`` (K+2,) 0, the event times, then
         max_time; ``incidence`` / ``lower`` / ``upper`` (K+2,) the values from each x
         on (to be drawn ``where="post"``); ``complete`` (see the class)."""
-        end = self.max_time if math.isfinite(self.max_time) else 0.0
-        last = self.times[-1] if self.times.size else 0.0
-        x = np.concatenate([[0.0], self.times, [max(end, last)]])
-        pad = (lambda a: np.concatenate([[0.0], a, a[-1:] if a.size else [0.0]]))
-        return dict(x=x, incidence=pad(self.incidence), lower=pad(self.lower), upper=pad(self.upper),
-                    complete=self.complete)
+        return dict(x=self._step_x(), incidence=_padded(self.incidence, 0.0), lower=_padded(self.lower, 0.0),
+                    upper=_padded(self.upper, 0.0), complete=self.complete)
 
 
 def cumulative_incidence(durations: Iterable[float], outcomes: Iterable[int], confidence: float = 0.95,
@@ -240,15 +248,7 @@ def cumulative_incidence(durations: Iterable[float], outcomes: Iterable[int], co
     (finite, >= 0) with ``outcomes`` (n,) SUCCESS, COLLISION (any other nonzero
     code counts as a competing event too) or CENSORED; ``method`` of the band:
     "log-log" (default) or "linear" (see the module docstring)."""
-    if method not in CI_METHODS:
-        raise ValueError(f"method must be one of {CI_METHODS}, got {method!r}")
-    z = _z(confidence)
-    t = np.asarray(list(durations), dtype=np.float64).reshape(-1)
-    o = np.asarray(list(outcomes), dtype=np.int64).reshape(-1)
-    if t.shape != o.shape:
-        raise ValueError(f"durations and outcomes differ in length: {t.size} vs {o.size}")
-    if t.size and not (np.isfinite(t).all() and (t >= 0).all()):
-        raise ValueError("durations must be finite and >= 0")
+    z, t, o = _inputs(durations, outcomes, np.int64, "outcomes", confidence, method)
     if (o < 0).any():
         raise ValueError(f"outcomes must be >= 0 (0 censored, 1 success, 2 collision), got {int(o.min())}")
     event = o > 0

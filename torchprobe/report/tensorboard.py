@@ -63,8 +63,6 @@ from . import video as _video
 EVAL_SCALARS = ("success", "collision", "time_to_merge", "time_to_cross", "gap_ahead", "gap_behind",
                 "mean_speed", "mean_jerk", "mean_angular_jerk", "min_distance", "min_gap", "min_ttc", "duration")
 PLANNER_SCALARS = ("fallbacks", "safety_interventions", "constraint_violation", "planner_ms")
-#: the estimator's per-episode metrics (runner/estimation.py), as ``belief/{key}``
-BELIEF_SCALARS = ("classified", "brier", "log_loss", "time_to_classify", "switch_delay")
 HPARAM_METRICS = ("time_to_merge", "time_to_cross", "gap_ahead", "gap_behind", "mean_speed", "mean_jerk",
                   "mean_angular_jerk", "min_distance", "min_gap", "min_ttc", "fallbacks", "safety_interventions",
                   "constraint_violation", "planner_ms")
@@ -227,6 +225,8 @@ def _plots():
 
 
 def _log_episodes(w, results: Sequence) -> None:
+    from ..runner.estimation import ESTIMATOR_KEYS  # the estimator's metrics, as belief/{key}
+
     succ = coll = 0
     for idx, r in enumerate(results):
         for k in EVAL_SCALARS:
@@ -241,7 +241,7 @@ def _log_episodes(w, results: Sequence) -> None:
             v = _finite(getattr(r, k, None))
             if v is not None:
                 w.add_scalar(f"planner/{k}", v, idx)
-        for k in BELIEF_SCALARS:
+        for k in ESTIMATOR_KEYS:
             v = _finite(getattr(r, k, None))
             if v is not None:
                 w.add_scalar(f"belief/{k}", v, idx)

@@ -321,12 +321,15 @@ class ClosedLoop:
         rows = self.rows
         self.pipeline.update(rows, obs, pred, [ep.generator for ep in eps], vehicle_length=eps[0].vehicle_length)
         mean = self.pipeline.belief_mean(rows)
-        thr = [math.nan if ep.threshold is None else ep.threshold for ep in eps]
-        p_def = defensive_probability(rows.belief, torch.tensor(thr, dtype=self.dtype, device=self.device))
-        p_def = p_def.detach().cpu().double().numpy()
+        p_def = None
+        if any(ep.threshold is not None for ep in eps):  # scenes whose drivers have types
+            thr = [math.nan if ep.threshold is None else ep.threshold for ep in eps]
+            p_def = defensive_probability(rows.belief, torch.tensor(thr, dtype=self.dtype, device=self.device))
+            p_def = p_def.detach().cpu().double().numpy()
         for i, ep in enumerate(eps):
             ep.phi.append(mean[i].detach().cpu().double().numpy())
-            ep.p_def.append(p_def[i])
+            if p_def is not None:
+                ep.p_def.append(p_def[i])
             if self.record:
                 ep.extra["particles"].append(rows.belief.particles[i].detach().cpu().numpy())
                 ep.extra["log_weights"].append(rows.belief.log_weights[i].detach().cpu().numpy())

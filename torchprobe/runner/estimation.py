@@ -49,12 +49,12 @@ def defensive_probability(belief: ParticleBelief, threshold: Tensor | float) -> 
 def estimator_metrics(p_defensive: np.ndarray, defensive: np.ndarray, merge_step: int, dt: float) -> dict:
     """The metrics of the module docstring from P(defensive) (S+1, n) and the true
     types (S+1, n) bool; NaN where undefined (no agents, no switch)."""
-    p = np.asarray(p_defensive, dtype=float)
-    y = np.asarray(defensive, dtype=bool)
     out = dict.fromkeys(ESTIMATOR_KEYS, math.nan)
-    if p.ndim != 2 or p.shape != y.shape or p.shape[0] == 0 or p.shape[1] == 0:
+    typed = _typed(p_defensive, defensive)
+    if typed is None:
         return out
-    k = merge_step if 0 <= merge_step < p.shape[0] else p.shape[0] - 1
+    p, y = typed
+    k = _merge_index(merge_step, len(p))
     correct = (p > 0.5) == y  # (S+1, n); P = 1/2 exactly counts as wrong
     pk, yk = p[k], y[k]
     out["classified"] = 100.0 * float(correct[k].mean())
@@ -66,6 +66,20 @@ def estimator_metrics(p_defensive: np.ndarray, defensive: np.ndarray, merge_step
     delays = [d for i in range(p.shape[1]) if (d := _switch_delay(correct[:, i], y[:, i], dt)) is not None]
     out["switch_delay"] = float(np.mean(delays)) if delays else math.nan
     return out
+
+
+def _typed(p_defensive, defensive) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """(P (S+1, n) float, y (S+1, n) bool), or None where the episode has no typed
+    drivers (empty, or the shapes disagree)."""
+    p = np.asarray(p_defensive if p_defensive is not None else [], dtype=float)
+    y = np.asarray(defensive if defensive is not None else [], dtype=bool)
+    return (p, y) if p.ndim == 2 and p.size and p.shape == y.shape else None
+
+
+def _merge_index(merge_step: Optional[int], steps: int) -> int:
+    """The merge step, or the last of ``steps`` observations for an episode that did not merge."""
+    m = -1 if merge_step is None else int(merge_step)
+    return m if 0 <= m < steps else steps - 1
 
 
 def _stayed_correct_since(correct: np.ndarray) -> int:
@@ -95,11 +109,11 @@ def merge_step_pairs(rows) -> tuple[np.ndarray, np.ndarray]:
     types are skipped. For the calibration diagram."""
     ps, ys = [], []
     for r in rows:
-        p, y = np.asarray(r.get("p_defensive") or [], float), np.asarray(r.get("defensive") or [], bool)
-        if p.ndim != 2 or p.size == 0 or p.shape != y.shape:
+        typed = _typed(r.get("p_defensive"), r.get("defensive"))
+        if typed is None:
             continue
-        m = int(r.get("merge_step", -1) if r.get("merge_step") is not None else -1)
-        k = m if 0 <= m < p.shape[0] else p.shape[0] - 1
+        p, y = typed
+        k = _merge_index(r.get("merge_step"), len(p))
         ps.append(p[k])
         ys.append(y[k])
     if not ps:
@@ -110,9 +124,7 @@ def merge_step_pairs(rows) -> tuple[np.ndarray, np.ndarray]:
 def classification_over_time(rows, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(times (S,), share classified correctly (S,), drivers counted (S,)): at
     each step, over the drivers of the episodes still running then."""
-    pairs = [(np.asarray(r.get("p_defensive") or [], float), np.asarray(r.get("defensive") or [], bool))
-             for r in rows]
-    pairs = [(p, y) for p, y in pairs if p.ndim == 2 and p.size and p.shape == y.shape]
+    pairs = [t for r in rows if (t := _typed(r.get("p_defensive"), r.get("defensive"))) is not None]
     S = max((len(p) for p, _ in pairs), default=0)
     hits, counts = np.zeros(S), np.zeros(S)
     for p, y in pairs:

@@ -30,7 +30,7 @@ import torch
 from ..belief import posterior_mean_cov
 from ..config import BeliefConfig, PlannerConfig
 from ..observation import SceneObservation
-from ..planner import Planner, PlanResult, braking_plan, shift_controls
+from ..planner import PlanResult, braking_plan, shift_controls
 from ..predictors import Predictor, PredictorOutput
 from ..types import AgentReference, EgoState, GaussianMixture
 from .belief_update import (agent_reference, belief_mode_probs, belief_observer, executed_ego_path, initial_belief,
@@ -175,11 +175,6 @@ class PlanningPipeline:
         # [m/s²] the braking fallback, never beyond the control bounds
         self.fallback_decel = min(abs(self.cfg.fallback_decel), -self.cfg.accel_bounds[0])
         self.dtype, self.device = dtype, torch.device(device)
-
-    @classmethod
-    def from_config(cls, planner_cfg: PlannerConfig, predictor: Predictor, belief: BeliefConfig,
-                    mode_probs: ModeProbs = "auto", **kw) -> "PlanningPipeline":
-        return cls(Planner(planner_cfg), predictor, belief, mode_probs, **kw)
 
     # ------------------------------------------------------------------ state
 
