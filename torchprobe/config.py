@@ -357,7 +357,12 @@ class SafetyConfig(CheckedConfig):
     prob_floor: float = 0.02  # [-] modes less likely than this are not guarded against
     length: float = 5.0  # [m] body length of the ego and the agents (highway-env's Vehicle.LENGTH)
     width: float = 2.0  # [m] body width
-    circles: int = 2  # circles per body in the solve's cover (radius covers a 1/circles slice of the box)
+    # circles per body in the solve's cover (each covers a 1/circles slice of the box).
+    # 3: 0.3 m beyond the box's sides instead of 2's 0.6 m. With 2, the covers of a
+    # car nosing in beside another overlapped 1.2 m wider than the bodies, the ego
+    # could not show itself to the driver it probed, and scene A.1 merged behind
+    # the defensive car instead of in front of it (seed 0; the five scenes measured)
+    circles: int = 3
     # [m] the footprint cost is zero while the covers are this far apart: a car in
     # the next lane (centres 4 m apart) leaves them 0.8 m, so it costs nothing
     clearance: float = 0.5

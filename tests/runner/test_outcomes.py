@@ -21,20 +21,12 @@ def outcome():
     return dict(zip(SCENES, results))
 
 
-A1_BLOCKED = pytest.mark.xfail(strict=True, reason=(
-    "the safety layer's footprint term keeps the ego's cover 0.5 m clear of the trailing car's modes while it "
-    "noses in, and the ego merges behind it (seed 0: at 19.3 s, its phi2 ending at 0.05); with the term's weight "
-    "at 1e-9 (the check alone) it merges in front at 14.9 s as before, with the follower guarded 0.5 s instead "
-    "of 1 s it collides. Issue 15"))
-
-
 def test_no_collision_and_every_scene_merges(outcome):
     for scene, r in outcome.items():
         assert not r.collision and r.success and r.fallbacks == 0, scene
         assert r.min_distance > 3.0, scene  # centre to centre: never closer than alongside in the next lane
 
 
-@A1_BLOCKED
 def test_a1_belief_finds_the_defensive_trailing_vehicle(outcome):
     r = outcome["A.1"]
     assert r.agent_defensive.tolist() == [True, False, False]
@@ -44,7 +36,6 @@ def test_a1_belief_finds_the_defensive_trailing_vehicle(outcome):
     assert r.phi_mean[-1, 0, 1] > r.phi_mean[0, 0, 1] + 0.1  # and kept it once the ego is in front
 
 
-@A1_BLOCKED
 def test_a1_merges_in_front_of_the_defensive_trailing_vehicle(outcome):
     r = outcome["A.1"]
     assert r.merged_ahead_of == 0 and r.merged_behind == 1

@@ -21,12 +21,16 @@ from torchprobe.types import EgoState, GaussianMixture
 CFG = SafetyConfig()
 
 
-def test_cover_circles_contain_the_box():
-    r = cover_radius(CFG)
-    # every point of the 5 x 2 box is within r of one of the two centres at ±1.25 m
-    xs, ys = np.meshgrid(np.linspace(-2.5, 2.5, 101), np.linspace(-1, 1, 41))
-    d = np.minimum(np.hypot(xs - 1.25, ys), np.hypot(xs + 1.25, ys))
-    assert d.max() <= r + 1e-12
+@pytest.mark.parametrize("circles", [1, 2, 3, 4])
+def test_cover_circles_contain_the_box(circles):
+    cfg = SafetyConfig(circles=circles)
+    r = cover_radius(cfg)
+    # every point of the 5 x 2 box is within r of one of the centres, equally spaced
+    # slices' middles (-2.5 + (i + 1/2) 5 / C); and r is the least such radius
+    centres = -2.5 + (np.arange(circles) + 0.5) * 5.0 / circles
+    xs, ys = np.meshgrid(np.linspace(-2.5, 2.5, 201), np.linspace(-1, 1, 41))
+    d = np.min([np.hypot(xs - c, ys) for c in centres], axis=0)
+    assert d.max() <= r + 1e-12 and d.max() >= r - 1e-9
 
 
 def test_barrier_values_continuity_and_gradient():
@@ -54,7 +58,7 @@ def _loop_footprint(ego, means, cfg):
     B, N, K, T, _ = means.shape
     r = cover_radius(cfg)
     out = np.zeros((B, N, K, T))
-    offs = [-1.25, 1.25]
+    offs = [-0.5 * cfg.length + (i + 0.5) * cfg.length / cfg.circles for i in range(cfg.circles)]
     for b in range(B):
         for n in range(N):
             for k in range(K):
@@ -73,13 +77,15 @@ def _loop_footprint(ego, means, cfg):
     return out
 
 
-def test_footprint_margins_match_a_loop():
+@pytest.mark.parametrize("circles", [2, 3])
+def test_footprint_margins_match_a_loop(circles):
+    cfg = SafetyConfig(circles=circles)
     s = random_scene(3, num_agents=2, num_modes=2, horizon=6, dtype=torch.float64, seed=3)
     means = s.prediction.means
     ego = torch.cat([torch.randn(3, 6, 2, dtype=torch.float64) * 5 + torch.tensor([0.0, 4.0]),
                      torch.rand(3, 6, 1, dtype=torch.float64), torch.full((3, 6, 1), 8.0, dtype=torch.float64)], -1)
-    got = footprint_margins(ego, agent_bodies(means, CFG, 0.1), CFG)
-    ref = _loop_footprint(ego.numpy(), means.numpy(), CFG)
+    got = footprint_margins(ego, agent_bodies(means, cfg, 0.1), cfg)
+    ref = _loop_footprint(ego.numpy(), means.numpy(), cfg)
     assert np.allclose(got.numpy(), ref, atol=1e-9)
 
 

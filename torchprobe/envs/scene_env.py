@@ -130,6 +130,12 @@ class SceneEnv(AbstractEnv):
         merges into ``target_lane_index`` instead (lane-change scenes)."""
         return None
 
+    def route_stop(self) -> Optional[float]:
+        """[m] Arc length along :meth:`route_polyline` where the ego's centre stands
+        with its front bumper on the route's stop line (the edge of a crossing), or
+        None: the route has none (:func:`torchprobe.runner.route.route_reference`)."""
+        return None
+
     def goal_reached(self, info: dict) -> bool:
         """Whether ``info`` (of reset / step) says the ego has reached its goal."""
         raise NotImplementedError

@@ -115,6 +115,7 @@ class _Episode:
     safety_interventions: int = 0
     merged_at: Optional[int] = None
     route: Optional[np.ndarray] = None  # (P, 2) the ego's route (intersection scenes), else None
+    stop: float = math.nan  # [m] along the route: the ego's centre at its stop line (NaN: none)
 
 
 #: Per-step arrays kept with ``record=True`` (see :class:`EpisodeResult`'s trajectory).
@@ -226,7 +227,8 @@ class ClosedLoop:
                 ego=[], agents=[], in_lane=[], crashed=[], controls=[], fell_back=[], safety_intervened=[],
                 candidate=[], info=[], violation=[], phi=[], extra={k: [] for k in _RECORDED},
                 agent_phi=np.array(info["agent_phi"]), agent_defensive=np.array(info["agent_defensive"]),
-                route=route, threshold=u.type_threshold())
+                route=route, stop=math.nan if route is None or u.route_stop() is None else float(u.route_stop()),
+                threshold=u.type_threshold())
             self._record_info(ep, info, N, u.goal_reached(info))
             if self.prefill_history:
                 ep.history.record_env(u)
@@ -354,7 +356,9 @@ class ClosedLoop:
         probing = torch.tensor([ep.steps * dt < rc.commit_time for ep in eps], device=self.device)
         valid = None  # (B, C) which gap candidates are real (lane-change scenes)
         if rows.routes is not None:
-            reference = route_reference(obs.ego, rows.routes, T, dt, speed, rc.route_speeds, rc.route_accel)
+            stop = torch.tensor([ep.stop for ep in eps], **kw)
+            reference = route_reference(obs.ego, rows.routes, T, dt, speed, rc.route_speeds, rc.route_accel,
+                                        stop=stop, brake=-self.pipeline.cfg.accel_bounds[0], box_fraction=rc.box_fraction)
         else:
             reference, valid = build_reference(obs.ego, current, obs.agent_mask, T, dt, lane_y, speed, rc,
                                                origin_y if rc.hold == "origin" else None, probing=probing)

@@ -135,6 +135,11 @@ class ReferenceConfig(CheckedConfig):
     # (go through / slow down / stop: cross before or after the others, see runner/route.py)
     route_speeds: tuple[float, ...] = (1.0, 0.5, 0.0)
     route_accel: float = 2.0  # [m/s²] largest speed change per second of a route candidate's speed profile
+    # [-] a route with a stop line (the intersection's box): candidates below this
+    # fraction of the route speed stop at the line, and once the ego can no longer
+    # stop there no candidate's target is below it, so none stands in the box
+    # (runner/route.py)
+    box_fraction: float = 0.5
 
     def check(self, path: str) -> None:
         for name in ("progress_weight", "switch_cost"):
@@ -152,6 +157,8 @@ class ReferenceConfig(CheckedConfig):
             raise ConfigError(f"{path}.commit_time: expected a value >= 0, got {self.commit_time}")
         if not self.route_speeds or any(not 0 <= f <= 2 for f in self.route_speeds):
             raise ConfigError(f"{path}.route_speeds: expected fractions in [0, 2], got {self.route_speeds}")
+        if not 0.0 < self.box_fraction <= 2.0:
+            raise ConfigError(f"{path}.box_fraction: expected a fraction in (0, 2], got {self.box_fraction}")
         if self.hold not in ("origin", "current"):
             raise ConfigError(f"{path}.hold: expected 'origin' or 'current', got {self.hold!r}")
         if self.candidates not in ("gaps", "lane"):

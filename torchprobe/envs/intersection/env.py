@@ -219,6 +219,12 @@ class IntersectionEnv(SceneEnv):
             points[j] = lanes[i].position(starts[i] + sj - bounds[i], 0.0)
         return points
 
+    def route_stop(self) -> float:
+        """The approach lane's end (the box's edge) less half the ego's length, along
+        :meth:`route_polyline` (which starts at the ego's initial position)."""
+        lane = self.road.network.get_lane(self._route[0])
+        return float(lane.length - self._ego_s0 - 0.5 * self.vehicle.LENGTH)
+
     def ego_crossed(self) -> bool:
         """On the exit lane (within half a lane width of its centre line) at least exit_distance along it."""
         v = self.vehicle
