@@ -271,6 +271,23 @@ def _ctx_style(fn: type) -> type:
                 {"forward": staticmethod(forward), "backward": staticmethod(fn.backward)})
 
 
+class _NativeFootprintBarrier(torch.autograd.Function):
+    """:class:`FootprintBarrier` with its forward in C++ (``torch.ops.torchprobe.footprint_barrier``,
+    torchprobe/native/footprint.cpp): the same cost and gradient in one pass."""
+
+    @staticmethod
+    def forward(ctx, ego, middle, tangent, screen2, extra, guarded, at, velocity, offsets, steps, consts):
+        two_r, c0, lat_lim, length, brake, lead_brake, dt, first_free, follower_cos = consts
+        cost, grad = torch.ops.torchprobe.footprint_barrier(
+            ego.detach(), middle, tangent, screen2, extra, guarded, at, velocity, offsets, steps,
+            (two_r, c0, lat_lim, length, brake, lead_brake, dt, follower_cos), first_free)
+        ctx.mark_non_differentiable(grad)
+        ctx.save_for_backward(grad)
+        return cost, grad
+
+    backward = FootprintBarrier.backward
+
+
 _SafetyBarrierEager = _ctx_style(SafetyBarrier)
 _ParticleKLEager = _ctx_style(ParticleKL)
 _FootprintBarrierEager = _ctx_style(FootprintBarrier)
@@ -295,7 +312,13 @@ def particle_kl(dist, static_logits, phi, log_weights, S, Cbar) -> Tensor:
     return fn.apply(dist, static_logits, phi, log_weights, S, Cbar)[0]
 
 
-def footprint_barrier(ego, middle, tangent, screen2, extra, guarded, at, velocity, offsets, steps, consts) -> Tensor:
-    """:class:`FootprintBarrier`: returns cost (B,)."""
-    fn = FootprintBarrier if _functorch_active() else _FootprintBarrierEager
+def footprint_barrier(ego, middle, tangent, screen2, extra, guarded, at, velocity, offsets, steps, consts,
+                      native: bool = False) -> Tensor:
+    """:class:`FootprintBarrier`: returns cost (B,). ``native``: its C++ kernel
+    (:mod:`torchprobe.native`, loaded; not inside torch.func transforms, where the
+    torch kernel runs)."""
+    if _functorch_active():
+        fn = FootprintBarrier
+    else:
+        fn = _NativeFootprintBarrier if native else _FootprintBarrierEager
     return fn.apply(ego, middle, tangent, screen2, extra, guarded, at, velocity, offsets, steps, consts)[0]

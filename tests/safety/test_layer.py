@@ -175,8 +175,9 @@ def test_fallback_brakes_within_the_bounds_and_layer_off_changes_nothing_else():
     assert not bool(r.diagnostics.safety_intervened[0]) and bool(r.diagnostics.safety_ok[0])
 
 
+@pytest.mark.parametrize("backend", ["torch", "native"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_fused_footprint_matches_plain_torch_and_gradcheck(seed):
+def test_fused_footprint_matches_plain_torch_and_gradcheck(seed, backend):
     from torchprobe.config import ObjectiveConfig
     from torchprobe.costs.base import Evaluation
     from torchprobe.costs.footprint import FootprintTerm, footprint_cost
@@ -187,7 +188,7 @@ def test_fused_footprint_matches_plain_torch_and_gradcheck(seed):
     g = torch.Generator().manual_seed(seed)
     u = (torch.randn(4, 25, 2, generator=g, dtype=torch.float64) * torch.tensor([2.0, 0.2], dtype=torch.float64))
     u.requires_grad_(True)
-    term = FootprintTerm(1.0, CFG, 5.0)
+    term = FootprintTerm(1.0, CFG, 5.0, backend=backend)
     fused = term.value(Evaluation(ps, u))
     (g_fused,) = torch.autograd.grad(fused.sum(), u)
     ev = Evaluation(ps, u)

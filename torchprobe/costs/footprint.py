@@ -13,6 +13,7 @@ import torch
 from ..chance import circle_offsets
 from ..config import SafetyConfig
 from ..fused import footprint_barrier
+from ..native import resolve
 from ..safety.layer import (FOLLOWER_COS, RSS_STEPS, agent_bodies, barrier, cover_radius, follower_entries,
                             footprint_margins, guarded_modes, rss_margins)
 from .base import CostTerm, Evaluation, register_cost_term
@@ -20,12 +21,22 @@ from .base import CostTerm, Evaluation, register_cost_term
 
 @register_cost_term("footprint")
 class FootprintTerm(CostTerm):
-    def __init__(self, weight: float, cfg: SafetyConfig | None = None, brake: float = 5.0):
+    def __init__(self, weight: float, cfg: SafetyConfig | None = None, brake: float = 5.0, backend: str = "auto"):
         super().__init__(weight)
         self.cfg = cfg or SafetyConfig()
         self.brake = float(brake)  # [m/s²] the ego's braking bound, b_min of the terminal condition
+        self.backend = backend  # auto | native | torch (torchprobe.native.resolve)
 
     def value(self, ev: Evaluation):
+        static = ev.aux.get("safety_static")
+        if static is None:  # plan-independent: once per solve when the solver keeps aux
+            static = self._static(ev)
+            ev.aux["safety_static"] = static
+        bodies, guarded, screen2, offsets, steps, consts, native = static
+        return footprint_barrier(ev.states[:, 1:], bodies.middle, bodies.tangent, screen2, bodies.extra,
+                                 guarded, bodies.at, bodies.velocity, offsets, steps, consts, native=native)
+
+    def _static(self, ev: Evaluation) -> tuple:
         s, c = ev.scene, self.cfg
         p = s.prediction
         bodies = ev.aux.get("safety_bodies")
@@ -33,18 +44,17 @@ class FootprintTerm(CostTerm):
             bodies = agent_bodies(p.means, c, s.cfg.dt)
         guarded = guarded_modes(p.probs, s.mask, c.prob_floor)  # (B, N, K)
         offsets = circle_offsets(c.circles, c.length, ev.states.dtype, ev.states.device)
-        screen2 = ev.aux.get("safety_screen")
-        if screen2 is None:  # plan-independent: once per solve when the solver keeps it in aux
-            reach = 2.0 * float(offsets.abs().max()) + 2.0 * cover_radius(c) + c.clearance
-            screen2 = torch.where(guarded[..., None], (reach + bodies.extra) ** 2, torch.full_like(bodies.extra, -1.0))
-            ev.aux["safety_screen"] = screen2
+        # centres farther apart than this cannot cost anything: the kernel screens them out
+        reach = 2.0 * float(offsets.abs().max()) + 2.0 * cover_radius(c) + c.clearance
+        screen2 = torch.where(guarded[..., None], (reach + bodies.extra) ** 2, torch.full_like(bodies.extra, -1.0))
         steps = RSS_STEPS if c.terminal and p.means.shape[1] > 0 else ()
         # steps from which a follower's mode is no longer guarded (0-based into t = 1..T)
         first_free = max(int(round(c.follower_response / s.cfg.dt + 1e-9)), 0)
         consts = (2.0 * cover_radius(c), c.clearance, c.width + c.lateral_margin, c.length, self.brake,
                   c.leader_brake, s.cfg.dt, first_free, FOLLOWER_COS)
-        return footprint_barrier(ev.states[:, 1:], bodies.middle, bodies.tangent, screen2, bodies.extra,
-                                 guarded.to(ev.states.dtype), bodies.at, bodies.velocity, offsets, steps, consts)
+        native = resolve(self.backend, ev.states.device)
+        return bodies, guarded.to(ev.states.dtype), screen2, offsets, steps, consts, native
+
 
 def footprint_cost(states, bodies, guarded, cfg: SafetyConfig, brake: float, dt: float):
     """The term's value in plain torch (autograd; the reference of the fused kernel):

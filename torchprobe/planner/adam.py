@@ -90,7 +90,7 @@ def build_objective(cfg: PlannerConfig) -> Objective:
     if cfg.name == "cc_mpc":
         obj.terms.append(ChanceTerm(1.0, cfg.chance))
     if cfg.safety.enabled:
-        obj.terms.append(FootprintTerm(cfg.safety.weight, cfg.safety, brake=-cfg.accel_bounds[0]))
+        obj.terms.append(FootprintTerm(cfg.safety.weight, cfg.safety, brake=-cfg.accel_bounds[0], backend=cfg.backend))
     return obj
 
 

@@ -1,0 +1,81 @@
+"""The native kernels (torchprobe/native): the same solves as the torch kernels they
+replace (which tests/safety/test_layer.py checks against plain autograd), the
+backend switch, and the torch fallback where they cannot be built."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+import torchprobe.native as native
+from torchprobe.config import ConfigError, PlannerConfig, from_dict
+from torchprobe.planner import Planner
+from torchprobe.synthetic import random_scene
+
+
+@pytest.mark.parametrize("name", ["probing", "no_probing", "cc_mpc"])
+def test_native_solve_equals_torch_solve(name):
+    cfg = PlannerConfig(name=name, iterations=20)
+    s = random_scene(6, num_agents=3, num_modes=3, horizon=25, num_particles=30, dtype=torch.float64, seed=4)
+    args = (s.ego, s.reference, s.prediction, s.belief, s.agents)
+    a = Planner(dataclasses.replace(cfg, backend="native")).plan(*args)
+    b = Planner(dataclasses.replace(cfg, backend="torch")).plan(*args)
+    assert torch.allclose(a.controls, b.controls, rtol=0, atol=1e-9)
+    # the footprint term shaped these solves (batch = one scene at a time: tests/test_planner.py, native by default)
+    off = Planner(dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, enabled=False))).plan(*args)
+    assert (a.controls - off.controls).abs().max() > 1e-3
+    assert torch.equal(a.diagnostics.safety_intervened, b.diagnostics.safety_intervened)
+    assert torch.allclose(a.diagnostics.safety_margin, b.diagnostics.safety_margin, rtol=0, atol=1e-9)
+
+
+def test_backend_resolution():
+    assert native.resolve("torch", "cpu") is False
+    assert native.resolve("native", "cpu") is True  # this machine has a compiler
+    assert native.resolve("auto", "cpu") is True
+    assert native.resolve("auto", "meta") is False  # not on the CPU: the torch kernels
+    with pytest.raises(native.NativeBuildError, match="CPU only"):
+        native.resolve("native", "meta")
+    with pytest.raises(ConfigError, match="backend"):
+        from_dict(PlannerConfig, {"backend": "cuda"})
+
+
+def test_auto_warns_once_and_falls_back_where_the_build_failed(monkeypatch):
+    monkeypatch.setattr(native, "_module", None)
+    monkeypatch.setattr(native, "_error", "RuntimeError: no compiler")
+    monkeypatch.setattr(native, "_warned", False)
+    with pytest.warns(RuntimeWarning, match="no compiler"):
+        assert native.resolve("auto", "cpu") is False
+    assert native.resolve("auto", "cpu") is False  # the second time silently
+    with pytest.raises(native.NativeBuildError, match="no compiler"):
+        native.resolve("native", "cpu")
+
+
+@pytest.mark.slow
+def test_without_a_compiler_planning_runs_on_the_torch_kernels(tmp_path):
+    # a fresh extension cache and no compiler: the build fails, the plan is the torch one
+    code = textwrap.dedent("""
+        import warnings, torch
+        from torchprobe.config import PlannerConfig
+        from torchprobe.planner import Planner
+        from torchprobe.synthetic import random_scene
+        import torchprobe.native as native
+        s = random_scene(2, dtype=torch.float64, seed=1)
+        args = (s.ego, s.reference, s.prediction, s.belief, s.agents)
+        with warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always")
+            a = Planner(PlannerConfig(iterations=10)).plan(*args)
+        assert native.build_error() is not None, "the build should have failed"
+        assert any("native kernels unavailable" in str(x.message) for x in w), [str(x.message) for x in w]
+        b = Planner(PlannerConfig(iterations=10, backend="torch")).plan(*args)
+        assert torch.equal(a.controls, b.controls)
+        print("ok")
+    """)
+    env = dict(os.environ, TORCH_EXTENSIONS_DIR=str(tmp_path / "ext"), CXX=str(tmp_path / "no-such-compiler"),
+               PATH=str(tmp_path))  # nor ninja, nor g++ on PATH
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]

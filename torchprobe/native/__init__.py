@@ -1,0 +1,106 @@
+"""Native CPU kernels (C++, built with torch's extension tooling at first use).
+
+``load()`` compiles ``footprint.cpp`` once per machine and torch version into
+torch's extension cache (``TORCH_EXTENSIONS_DIR``, default
+``~/.cache/torch_extensions``; the build holds a lock there, so processes that
+start together build it once and the others wait, then load it) and returns the
+module, or None where it cannot be built (no C++ compiler, no ninja): the torch
+kernels in :mod:`torchprobe.fused` then run instead, with one warning saying why.
+They stay the reference the native ones are tested against (tests/test_native.py).
+
+Which one runs is ``planner.backend`` (:class:`torchprobe.config.PlannerConfig`):
+``auto`` (native on the CPU when it builds), ``native`` (an error if it does
+not), ``torch``.
+"""
+from __future__ import annotations
+
+import os
+import threading
+import warnings
+from pathlib import Path
+from typing import Any, Optional
+
+_SOURCES = (Path(__file__).with_name("footprint.cpp"),)
+_lock = threading.Lock()
+_module: Any = None
+_error: Optional[str] = None
+
+
+class NativeBuildError(RuntimeError):
+    """The native kernels could not be built (the message says why)."""
+
+
+def load() -> Any:
+    """``torch.ops.torchprobe`` with the compiled operators, or None if they cannot be
+    built (the reason: :func:`build_error`)."""
+    global _module, _error
+    if _module is not None or _error is not None:
+        return _module
+    with _lock:
+        if _module is None and _error is None:
+            try:
+                from torch.utils import cpp_extension
+
+                _ninja_on_path()
+
+                import torch
+
+                # an operator library (torch.ops.torchprobe.*), not a Python module: no pybind11 to compile
+                cpp_extension.load(name="torchprobe_native", sources=[str(p) for p in _SOURCES],
+                                   extra_cflags=["-O3"], is_python_module=False,
+                                   verbose=bool(os.environ.get("TORCHPROBE_NATIVE_VERBOSE")))
+                _module = torch.ops.torchprobe
+            except Exception as e:  # no compiler, no ninja, a failed build: the torch path runs
+                _error = f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
+    return _module
+
+
+def _ninja_on_path() -> None:
+    """torch's build runs ``ninja`` from PATH: add the PyPI package's (a venv that is not
+    activated has it outside PATH)."""
+    try:
+        import ninja
+    except ImportError:
+        return
+    bin_dir = getattr(ninja, "BIN_DIR", None)
+    if bin_dir and bin_dir not in os.environ.get("PATH", "").split(os.pathsep):
+        os.environ["PATH"] = bin_dir + os.pathsep + os.environ.get("PATH", "")
+
+
+def build_error() -> Optional[str]:
+    """Why :func:`load` returned None (None if it built or was not tried)."""
+    return _error
+
+
+def resolve(backend: str, device: Any = "cpu") -> bool:
+    """Whether ``backend`` (auto | native | torch) runs the native kernels on ``device``.
+    ``native`` raises :class:`NativeBuildError` where they cannot run; ``auto`` falls
+    back to torch with one warning."""
+    import torch
+
+    if backend == "torch":
+        return False
+    on_cpu = torch.device(device).type == "cpu"
+    if backend == "native":
+        if not on_cpu:
+            raise NativeBuildError(f"planner.backend: native runs on the CPU only, got device {device}")
+        if load() is None:
+            raise NativeBuildError(f"planner.backend: native kernels could not be built ({_error})")
+        return True
+    if not on_cpu:
+        return False
+    if load() is None:
+        _warn_once()
+        return False
+    return True
+
+
+_warned = False
+
+
+def _warn_once() -> None:
+    global _warned
+    if not _warned:
+        _warned = True
+        warnings.warn(f"torchprobe: native kernels unavailable ({_error}); using the torch kernels "
+                      "(planner.backend: torch silences this)", RuntimeWarning, stacklevel=3)
