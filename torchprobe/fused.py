@@ -288,6 +288,39 @@ class _NativeFootprintBarrier(torch.autograd.Function):
     backward = FootprintBarrier.backward
 
 
+class _NativeSafetyBarrier(torch.autograd.Function):
+    """:class:`SafetyBarrier` in C++ (``torch.ops.torchprobe.soft_barrier``, torchprobe/native/
+    objective.cpp): cost, risk and the cost's gradient in one pass; the backward scales it."""
+
+    @staticmethod
+    def forward(ctx, ego_pos, risk_pos, means, prec, bures2, probs, mask, alpha, L, beta):
+        cost, risk, grad = torch.ops.torchprobe.soft_barrier(
+            ego_pos.detach(), None if risk_pos is None else risk_pos.detach(), means, prec, bures2, probs, mask,
+            float(alpha), float(L), float(beta))
+        ctx.mark_non_differentiable(risk)
+        ctx.save_for_backward(grad)
+        return cost, risk
+
+    @staticmethod
+    def backward(ctx, g_cost, *unused):
+        (grad,) = ctx.saved_tensors
+        return g_cost[:, None, None] * grad, None, None, None, None, None, None, None, None, None
+
+
+class _NativeParticleKL(torch.autograd.Function):
+    """:class:`ParticleKL` with its forward in C++ (``torch.ops.torchprobe.particle_kl``): one pass
+    over the particles per agent; the same backward."""
+
+    @staticmethod
+    def forward(ctx, dist, static_logits, phi, log_weights, S, Cbar):
+        kl, pi, q = torch.ops.torchprobe.particle_kl(dist.detach(), static_logits, phi, log_weights, S, Cbar)
+        ctx.mark_non_differentiable(pi, q)
+        ctx.save_for_backward(pi, q, phi, log_weights.exp(), Cbar)
+        return kl, pi, q
+
+    backward = ParticleKL.backward
+
+
 _SafetyBarrierEager = _ctx_style(SafetyBarrier)
 _ParticleKLEager = _ctx_style(ParticleKL)
 _FootprintBarrierEager = _ctx_style(FootprintBarrier)
@@ -299,16 +332,18 @@ def _functorch_active() -> bool:
     return torch._C._functorch.peek_interpreter_stack() is not None
 
 
-def safety_barrier(ego_pos, risk_pos, means, prec, bures2, probs, mask, alpha, L, beta) -> tuple[Tensor, Tensor]:
-    """:class:`SafetyBarrier`: returns cost (B,), risk (B, N, K, T)."""
-    fn = SafetyBarrier if _functorch_active() else _SafetyBarrierEager
+def safety_barrier(ego_pos, risk_pos, means, prec, bures2, probs, mask, alpha, L, beta,
+                   native: bool = False) -> tuple[Tensor, Tensor]:
+    """:class:`SafetyBarrier`: returns cost (B,), risk (B, N, K, T); ``native``: in C++
+    (as :func:`footprint_barrier`)."""
+    fn = SafetyBarrier if _functorch_active() else (_NativeSafetyBarrier if native else _SafetyBarrierEager)
     out = fn.apply(ego_pos, risk_pos, means, prec, bures2, probs, mask, alpha, L, beta)
     return out[0], out[1]
 
 
-def particle_kl(dist, static_logits, phi, log_weights, S, Cbar) -> Tensor:
-    """:class:`ParticleKL`: returns KL (B, N, K)."""
-    fn = ParticleKL if _functorch_active() else _ParticleKLEager
+def particle_kl(dist, static_logits, phi, log_weights, S, Cbar, native: bool = False) -> Tensor:
+    """:class:`ParticleKL`: returns KL (B, N, K); ``native``: its forward in C++."""
+    fn = ParticleKL if _functorch_active() else (_NativeParticleKL if native else _ParticleKLEager)
     return fn.apply(dist, static_logits, phi, log_weights, S, Cbar)[0]
 
 

@@ -59,6 +59,9 @@ class CostTerm(ABC):
     """
 
     name: str = "term"
+    #: auto | native | torch: which kernel a term with a native one runs (torchprobe.native.resolve;
+    #: the planner sets it from ``planner.backend``)
+    backend: str = "auto"
 
     def __init__(self, weight: float):
         self.weight = float(weight)

@@ -5,6 +5,7 @@ import torch
 
 from ..behaviour import distance_feature
 from ..fused import particle_kl
+from ..native import resolve
 from ..information import agent_info, expected_info_gain, risk_cutoff_mask
 from .base import CostTerm, Evaluation, register_cost_term
 
@@ -24,7 +25,8 @@ class InformationTerm(CostTerm):
         if cfg.info.variant == "kl":
             # fused kernel with an analytic gradient (fused.ParticleKL); equal to
             # information.info_gain on log_softmax of the logits (tests/test_fused.py)
-            per_mode = particle_kl(dist, s.static_logits, phi, s.log_weights, S, C)
+            per_mode = particle_kl(dist, s.static_logits, phi, s.log_weights, S, C,
+                                   native=resolve(self.backend, dist.device))
         else:
             logits = torch.addcmul(s.static_logits, phi, dist[..., None])  # (B, N, K, M)
             per_mode = expected_info_gain(torch.log_softmax(logits, dim=-2), s.log_weights, particle_dim=-1)

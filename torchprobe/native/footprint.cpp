@@ -166,7 +166,7 @@ std::vector<at::Tensor> footprint_barrier(const at::Tensor& ego, const at::Tenso
 
 // torch.ops.torchprobe.footprint_barrier: cost (B,) and gradient (B, T, 4). Registered for the
 // CPU only; a CUDA kernel would register under the same schema.
-TORCH_LIBRARY(torchprobe, m) {
+TORCH_LIBRARY_FRAGMENT(torchprobe, m) {
   m.def("footprint_barrier(Tensor ego, Tensor middle, Tensor tangent, Tensor screen2, Tensor extra, "
         "Tensor guarded, Tensor at, Tensor velocity, Tensor offsets, int[] steps, float[] consts, "
         "int first_free) -> Tensor[]");

@@ -90,7 +90,9 @@ def build_objective(cfg: PlannerConfig) -> Objective:
     if cfg.name == "cc_mpc":
         obj.terms.append(ChanceTerm(1.0, cfg.chance))
     if cfg.safety.enabled:
-        obj.terms.append(FootprintTerm(cfg.safety.weight, cfg.safety, brake=-cfg.accel_bounds[0], backend=cfg.backend))
+        obj.terms.append(FootprintTerm(cfg.safety.weight, cfg.safety, brake=-cfg.accel_bounds[0]))
+    for term in obj.terms:
+        term.backend = cfg.backend
     return obj
 
 
