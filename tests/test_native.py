@@ -79,3 +79,45 @@ def test_without_a_compiler_planning_runs_on_the_torch_kernels(tmp_path):
                PATH=str(tmp_path))  # nor ninja, nor g++ on PATH
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
+
+
+def _plans_near_agents(means: torch.Tensor, seed: int) -> torch.Tensor:
+    """Ego plans (B, T+1, 4) that wander among the agents' mode paths, so that some
+    steps overlap a body, some come near one and some are clear."""
+    B, N, K, T, _ = means.shape
+    g = torch.Generator().manual_seed(seed)
+    pick = means[torch.arange(B), torch.randint(N, (B,), generator=g), torch.randint(K, (B,), generator=g)]  # (B, T, 2)
+    pos = pick + torch.randn(B, 1, 2, generator=g, dtype=means.dtype) * 6.0 \
+        + torch.randn(B, T, 2, generator=g, dtype=means.dtype).cumsum(1) * 0.3
+    head = torch.rand(B, T, 1, generator=g, dtype=means.dtype) * 6.3 - 3.15
+    speed = torch.rand(B, T, 1, generator=g, dtype=means.dtype) * 12.0
+    states = torch.cat([pos, head, speed], -1)
+    return torch.cat([states[:, :1], states], 1)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_native_check_equals_the_torch_check(seed):
+    from torchprobe.config import SafetyConfig
+    from torchprobe.safety.layer import agent_bodies, check_plans
+    from torchprobe.synthetic import lane_scene
+
+    assert native.resolve("native")
+    scenes = [random_scene(16, num_agents=3, num_modes=3, horizon=25, dtype=torch.float64, seed=seed)]
+    # a standing car (heading unknown: the disc), a follower closing up, nobody at all
+    scenes.append(lane_scene([(15.0, 0.0, 0.0), (-8.0, 0.0, 9.0)], [(0.0, 0.0, 0.7), (1.5, 0.0, 0.3)], batch_size=16))
+    scenes.append(lane_scene([], [(0.0, 0.0, 1.0)], batch_size=4))
+    seen = set()
+    for cfg in (SafetyConfig(), SafetyConfig(circles=2, check_margin=0.3, follower_response=0.55),
+                SafetyConfig(terminal=False, prob_floor=0.3)):
+        for s in scenes:
+            p = s.prediction
+            states = _plans_near_agents(p.means, seed) if p.means.shape[1] else s.reference
+            bodies = agent_bodies(p.means, cfg, 0.1)
+            a = check_plans(states, p, cfg, 5.0, 0.1, bodies, native=True)
+            b = check_plans(states, p, cfg, 5.0, 0.1, bodies, native=False)
+            assert torch.equal(a.footprint_ok, b.footprint_ok) and torch.equal(a.terminal_ok, b.terminal_ok)
+            assert torch.allclose(a.min_margin, b.min_margin, rtol=0, atol=1e-9)
+            seen.update((name, bool(v)) for name, x in (("footprint", b.footprint_ok), ("terminal", b.terminal_ok))
+                        for v in x)
+    # the cases cover both outcomes of both parts
+    assert seen == {("footprint", True), ("footprint", False), ("terminal", True), ("terminal", False)}

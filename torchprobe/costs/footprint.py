@@ -14,8 +14,8 @@ from ..chance import circle_offsets
 from ..config import SafetyConfig
 from ..fused import footprint_barrier
 from ..native import resolve
-from ..safety.layer import (FOLLOWER_COS, RSS_STEPS, agent_bodies, barrier, cover_radius, follower_entries,
-                            footprint_margins, guarded_modes, rss_margins)
+from ..safety.layer import (FOLLOWER_COS, RSS_STEPS, agent_bodies, barrier, cover_radius, first_free_step,
+                            follower_entries, footprint_margins, guarded_modes, rss_margins)
 from .base import CostTerm, Evaluation, register_cost_term
 
 
@@ -49,7 +49,7 @@ class FootprintTerm(CostTerm):
         screen2 = torch.where(guarded[..., None], (reach + bodies.extra) ** 2, torch.full_like(bodies.extra, -1.0))
         steps = RSS_STEPS if c.terminal and p.means.shape[1] > 0 else ()
         # steps from which a follower's mode is no longer guarded (0-based into t = 1..T)
-        first_free = max(int(round(c.follower_response / s.cfg.dt + 1e-9)), 0)
+        first_free = first_free_step(c, s.cfg.dt, ev.states.shape[1] - 1)
         consts = (2.0 * cover_radius(c), c.clearance, c.width + c.lateral_margin, c.length, self.brake,
                   c.leader_brake, s.cfg.dt, first_free, FOLLOWER_COS)
         native = resolve(self.backend, ev.states.device)

@@ -20,7 +20,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Optional
 
-_SOURCES = tuple(Path(__file__).with_name(f) for f in ("footprint.cpp", "objective.cpp"))
+_SOURCES = tuple(Path(__file__).with_name(f) for f in ("footprint.cpp", "objective.cpp", "check.cpp"))
 _lock = threading.Lock()
 _module: Any = None
 _error: Optional[str] = None

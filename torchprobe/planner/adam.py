@@ -17,6 +17,7 @@ import torch
 from ..config import PlannerConfig
 from ..costs.chance import ChanceTerm
 from ..costs.footprint import FootprintTerm
+from ..native import resolve
 from ..objective import Objective
 from ..safety.layer import agent_bodies, check_plans
 from ..scene import PreparedScene, prepare_scene, repeat_scene, with_reference
@@ -236,7 +237,8 @@ class Planner:
             if idx.numel() == 0:
                 break
             res = check_plans(states[idx], GaussianMixture(p.means[idx], p.covs[idx], p.probs[idx], p.mask[idx]),
-                              cfg.safety, -cfg.accel_bounds[0], dt, None if bodies is None else bodies.rows(idx))
+                              cfg.safety, -cfg.accel_bounds[0], dt, None if bodies is None else bodies.rows(idx),
+                              native=resolve(cfg.backend, states.device))
             checked[idx], ok[idx], margin[idx] = True, res.ok, res.min_margin
             score = torch.where(checked & ~ok, torch.full_like(score, math.inf), score)
         rejected = (checked & ~ok).view(B, per).sum(1)
@@ -254,7 +256,8 @@ class Planner:
         left = unsafe
         for d in sorted({decel, brake}):
             fb_u, fb_x = braking_plan(scene.state0, T, dt, d)
-            fb = check_plans(fb_x, scene.prediction, cfg.safety, brake, dt, bodies)
+            fb = check_plans(fb_x, scene.prediction, cfg.safety, brake, dt, bodies,
+                             native=resolve(cfg.backend, fb_x.device))
             # the gentler braking where it passes; the bound wherever nothing gentler did
             use = left & (fb.ok | (d >= brake))
             controls = torch.where(use[:, None, None], fb_u, controls)

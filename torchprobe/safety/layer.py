@@ -204,16 +204,26 @@ class SafetyCheck:
     min_margin: Tensor
 
 
+def first_free_step(cfg: SafetyConfig, dt: float, horizon: int) -> int:
+    """The first step (0-based into t = 1..T) past a follower's response time, as
+    :func:`follower_entries` has it (``horizon`` where there is none)."""
+    return next((t for t in range(horizon) if (t + 1) * dt > cfg.follower_response + 1e-9), horizon)
+
+
 def check_plans(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, brake: float, dt: float,
-                bodies: AgentBodies | None = None) -> SafetyCheck:
+                bodies: AgentBodies | None = None, native: bool = False) -> SafetyCheck:
     """Check plans ``states (B, T+1, 4)`` against every guarded mode of
     ``prediction`` (B, N, K, T, ·): the exact oriented boxes (grown by
     ``cfg.check_margin``) at every step t = 1..T must not overlap, an agent of
     unknown heading being its covering disc (a follower past its response time
-    excepted, :func:`follower_entries`); and the terminal condition."""
+    excepted, :func:`follower_entries`); and the terminal condition.
+    ``native``: in one C++ call (:mod:`torchprobe.native`, loaded); this torch code is
+    its reference."""
     with torch.no_grad():
         if bodies is None:
             bodies = agent_bodies(prediction.means, cfg, dt)
+        if native:
+            return _check_native(states, prediction, cfg, brake, dt, bodies)
         ego = states[:, 1:]  # (B, T, 4)
         guarded = guarded_modes(prediction.probs, prediction.mask, cfg.prob_floor)[..., None]  # (B, N, K, 1)
         e_pos, e_th = ego[:, None, None, :, :2], ego[:, None, None, :, 2]
@@ -235,3 +245,19 @@ def check_plans(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
             terminal_ok = torch.ones_like(footprint_ok)
         return SafetyCheck(ok=footprint_ok & terminal_ok, footprint_ok=footprint_ok, terminal_ok=terminal_ok,
                            min_margin=min_margin)
+
+
+def _check_native(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, brake: float, dt: float,
+                  bodies: AgentBodies) -> SafetyCheck:
+    ego = states[:, 1:]
+    T = ego.shape[1]
+    guarded = guarded_modes(prediction.probs, prediction.mask, cfg.prob_floor)
+    steps = list(RSS_STEPS) if cfg.terminal and prediction.means.shape[1] > 0 else []
+    consts = [cfg.length, cfg.width, cfg.check_margin, body_radius(cfg), 2.0 * cover_radius(cfg),
+              cfg.width + cfg.lateral_margin, float(brake), cfg.leader_brake, float(dt), FOLLOWER_COS]
+    footprint_ok, terminal_ok, margin = torch.ops.torchprobe.check_plans(
+        ego, bodies.middle, bodies.tangent, bodies.heading, bodies.known, bodies.extra, guarded, bodies.at,
+        bodies.velocity, circle_offsets(cfg.circles, cfg.length, ego.dtype, ego.device), steps, consts,
+        first_free_step(cfg, dt, T))
+    return SafetyCheck(ok=footprint_ok & terminal_ok, footprint_ok=footprint_ok, terminal_ok=terminal_ok,
+                       min_margin=margin)
