@@ -135,6 +135,20 @@ def test_a_folder_written_before_predictors_existed_resumes(in_process, tmp_path
     assert str(e.value).count("predictors:") == 1
 
 
+def test_the_kernel_backend_is_an_execution_detail(in_process, tmp_path):
+    # planner.backend (native / torch kernels, equal to rounding) may change between
+    # sessions, and a folder written before the field existed resumes
+    cfg, folder, out = in_process
+    copy = tmp_path / "run"
+    shutil.copytree(folder, copy)
+    saved = to_dict(cfg)
+    del saved["planner"]["backend"]
+    (copy / "config.yaml").write_text(yaml.safe_dump(saved, sort_keys=False))
+    again = run_evaluation(tiny("planner.backend=torch"), copy, progress=False)
+    assert again.episodes_run == 0 and again.rows == out.rows
+    assert yaml.safe_load((copy / "config.yaml").read_text())["planner"]["backend"] == "torch"
+
+
 # 2 seeds x 1 planner x 2 predictors; dashboard without videos (the labels, the success curve)
 ARMS = ["planners=[probing]", "predictors=[glk_speed, constant_velocity]", "episodes=2", "workers=1",
         "video_episodes=0"]

@@ -29,7 +29,9 @@ from ..runner.config import LoopConfig
 PLANNER_NAMES: tuple[str, ...] = typing.get_args(typing.get_type_hints(PlannerConfig)["name"])
 
 #: Fields that may differ between the sessions of one run folder.
-EXECUTION_FIELDS = ("name", "batch_size", "workers", "backend", "ray_address", "dashboard", "video_episodes")
+# (planner.backend: the native and torch kernels give the same results to rounding, as batching does)
+EXECUTION_FIELDS = ("name", "batch_size", "workers", "backend", "ray_address", "dashboard", "video_episodes",
+                    "planner.backend")
 #: Fields added since run folders were first written, with the value that does
 #: what a run without them did: a saved config.yaml lacking one resumes when the
 #: new config holds that value (:func:`fields_absent`).
@@ -197,7 +199,13 @@ def fields_absent(raw: Any, cfg: EvalConfig, ignore: tuple[str, ...] = EXECUTION
     def same_as_absent(key: str, value: Any) -> bool:
         return key in SAME_AS_ABSENT and _plain(value) == _plain(SAME_AS_ABSENT[key])
     return sorted((k, v) for k, v in _flatten(to_dict(cfg)).items()
-                  if k.split(".")[0] not in ignore and not present(k) and not same_as_absent(k, v))
+                  if not _ignored(k, ignore) and not present(k) and not same_as_absent(k, v))
+
+
+def _ignored(key: str, ignore: tuple[str, ...]) -> bool:
+    """``key`` (dotted) is one of ``ignore``'s fields, or under one of them."""
+    parts = key.split(".")
+    return any(".".join(parts[:i]) in ignore for i in range(1, len(parts) + 1))
 
 
 def _plain(v: Any) -> Any:
@@ -207,11 +215,11 @@ def _plain(v: Any) -> Any:
 def config_differences(saved: EvalConfig, new: EvalConfig, ignore: tuple[str, ...] = EXECUTION_FIELDS
                        ) -> list[tuple[str, Any, Any]]:
     """[(dotted field, saved value, new value)] where the two configs differ,
-    leaving out the ``ignore`` fields (top-level names)."""
+    leaving out the ``ignore`` fields (dotted names, each with the fields under it)."""
     a, b = _flatten(to_dict(saved)), _flatten(to_dict(new))
     out = []
     for k in sorted(set(a) | set(b)):
-        if k.split(".")[0] in ignore:
+        if _ignored(k, ignore):
             continue
         if a.get(k) != b.get(k):
             out.append((k, a.get(k), b.get(k)))
