@@ -352,8 +352,5 @@ def footprint_barrier(ego, middle, tangent, screen2, extra, guarded, at, velocit
     """:class:`FootprintBarrier`: returns cost (B,). ``native``: its C++ kernel
     (:mod:`torchprobe.native`, loaded; not inside torch.func transforms, where the
     torch kernel runs)."""
-    if _functorch_active():
-        fn = FootprintBarrier
-    else:
-        fn = _NativeFootprintBarrier if native else _FootprintBarrierEager
+    fn = FootprintBarrier if _functorch_active() else (_NativeFootprintBarrier if native else _FootprintBarrierEager)
     return fn.apply(ego, middle, tangent, screen2, extra, guarded, at, velocity, offsets, steps, consts)[0]

@@ -75,12 +75,13 @@ def build_error() -> Optional[str]:
 def resolve(backend: str, device: Any = "cpu") -> bool:
     """Whether ``backend`` (auto | native | torch) runs the native kernels on ``device``.
     ``native`` raises :class:`NativeBuildError` where they cannot run; ``auto`` falls
-    back to torch with one warning."""
-    import torch
-
+    back to torch with one warning. Cheap once loaded: the cost terms call it every
+    Adam iteration."""
     if backend == "torch":
         return False
-    on_cpu = torch.device(device).type == "cpu"
+    on_cpu = (device.type if hasattr(device, "type") else str(device).split(":")[0]) == "cpu"
+    if on_cpu and _module is not None:
+        return True
     if backend == "native":
         if not on_cpu:
             raise NativeBuildError(f"planner.backend: native runs on the CPU only, got device {device}")

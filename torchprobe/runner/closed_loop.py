@@ -227,7 +227,7 @@ class ClosedLoop:
                 ego=[], agents=[], in_lane=[], crashed=[], controls=[], fell_back=[], safety_intervened=[],
                 candidate=[], info=[], violation=[], phi=[], extra={k: [] for k in _RECORDED},
                 agent_phi=np.array(info["agent_phi"]), agent_defensive=np.array(info["agent_defensive"]),
-                route=route, stop=math.nan if route is None or u.route_stop() is None else float(u.route_stop()),
+                route=route, stop=_stop_arc(u, route),
                 threshold=u.type_threshold())
             self._record_info(ep, info, N, u.goal_reached(info))
             if self.prefill_history:
@@ -500,6 +500,12 @@ class ClosedLoop:
         finally:
             for ep in self.episodes:
                 ep.env.close()
+
+
+def _stop_arc(env, route) -> float:
+    """[m] The route's stop line along it (:meth:`SceneEnv.route_stop`), NaN where there is none."""
+    stop = env.route_stop() if route is not None else None
+    return math.nan if stop is None else float(stop)
 
 
 def run_episodes(scene: str | Sequence[str], planner_cfg: PlannerConfig, seeds: Sequence[int] = (0,),

@@ -111,6 +111,13 @@ def agent_bodies(means: Tensor, cfg: SafetyConfig, dt: float) -> AgentBodies:
 FOLLOWER_COS = 0.5
 
 
+def first_free_step(cfg: SafetyConfig, dt: float, horizon: int) -> int:
+    """The first step (0-based into t = 1..T) past a follower's response time
+    (``horizon`` where there is none): the one rule of :func:`follower_entries`, the
+    footprint term and the native check."""
+    return next((t for t in range(horizon) if (t + 1) * dt > cfg.follower_response + 1e-9), horizon)
+
+
 def follower_entries(ego_states: Tensor, bodies: AgentBodies, cfg: SafetyConfig, dt: float) -> Tensor:
     """(B, N, K, T) bool: entries past a follower's response time, where the mode is
     behind the ego and heading its way (``cfg.follower_response``): not guarded.
@@ -122,7 +129,7 @@ def follower_entries(ego_states: Tensor, bodies: AgentBodies, cfg: SafetyConfig,
     behind = (c * rx + s * ry) < 0
     same_way = (c * bodies.tangent[0] + s * bodies.tangent[1]) > FOLLOWER_COS
     T = ego_states.shape[1]
-    late = torch.arange(1, T + 1, device=ego_states.device) * dt > cfg.follower_response + 1e-9
+    late = torch.arange(T, device=ego_states.device) >= first_free_step(cfg, dt, T)
     return behind & same_way & late
 
 
@@ -202,12 +209,6 @@ class SafetyCheck:
     footprint_ok: Tensor
     terminal_ok: Tensor
     min_margin: Tensor
-
-
-def first_free_step(cfg: SafetyConfig, dt: float, horizon: int) -> int:
-    """The first step (0-based into t = 1..T) past a follower's response time, as
-    :func:`follower_entries` has it (``horizon`` where there is none)."""
-    return next((t for t in range(horizon) if (t + 1) * dt > cfg.follower_response + 1e-9), horizon)
 
 
 def check_plans(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, brake: float, dt: float,
