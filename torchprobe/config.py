@@ -230,24 +230,100 @@ class ObjectiveConfig(CheckedConfig):
         _positive(path, "horizon", self.horizon)
 
 
+# --------------------------------------------------------------------------- agents
+
+#: φ of an aggressive agent (paper Sec. V-A): speed, distance, lane keeping.
+PHI_AGGRESSIVE = (0.5, 0.25, 0.25)
+#: φ of a defensive agent (paper Sec. V-A).
+PHI_DEFENSIVE = (0.2, 0.6, 0.2)
+#: Mean φ of an aggressive agent in the Monte Carlo scenes (paper Sec. V-C).
+PHI_AGGRESSIVE_MC = (0.5, 0.3, 0.3)
+
+
+def _default_candidates() -> tuple[float, ...]:
+    return tuple(-5.0 + 0.5 * i for i in range(17))  # -5.0, -4.5, ..., 3.0
+
+
+@dataclass(frozen=True)
+class DriverConfig(CheckedConfig):
+    """The lane-change drivers' reward model (:mod:`torchprobe.driver_model`): how a
+    :class:`~torchprobe.envs.reward_driver.RewardDriver` evaluates its candidate
+    accelerations, and how the belief's ``observation: driver`` scores them.
+    Body sizes default to highway-env's ``Vehicle.LENGTH`` / ``WIDTH``."""
+
+    horizon: float = 3.0  # [s] look-ahead of the reward sum (T = horizon / dt steps)
+    dt: float = 0.1  # [s] step of the reward sum
+    # [m/s²] candidate constant accelerations, ascending; 0 must be one of them so
+    # that a driver at v̄ with nobody near holds its speed exactly
+    candidates: tuple[float, ...] = field(default_factory=_default_candidates)
+    distance_cap: float = 12.0  # [m] d_max of d_sat(d) = d_max tanh(d / d_max)
+    lateral_weight: float = 4.0  # κ [-], weight of the side-to-side clearance in d
+    vehicle_length: float = 5.0  # [m] L, body length of every vehicle
+    vehicle_width: float = 2.0  # [m] W, body width of every vehicle
+    min_gap: float = 2.0  # [m] bumper gap to a leader in its lane the agent never plans below
+    # [-] weight of the vehicles behind the agent now in its distance sum (those
+    # ahead count 1). 0: a driver keeps its distance from what it could run into
+    # and leaves the gap behind it to its follower, as IDM does; with 1 the car
+    # behind cancels the one cutting in ahead, and a defensive agent with a
+    # follower 14 m back did not yield to a car nosing in 6.5 m ahead, centre
+    # to centre (A.2).
+    rear_weight: float = 0.0
+    max_speed: float = 40.0  # [m/s] speed cap (highway-env's Vehicle.MAX_SPEED)
+
+    def check(self, path: str) -> None:
+        steps = self.horizon / self.dt
+        if self.dt <= 0 or self.horizon <= 0 or abs(steps - round(steps)) > 1e-6:
+            raise ConfigError(f"{path}: horizon {self.horizon} s must be a positive multiple of dt {self.dt} s")
+        c = self.candidates
+        if not c or any(b <= a for a, b in zip(c, c[1:])) or 0.0 not in c:
+            raise ConfigError(f"{path}: candidates must be ascending, distinct and include 0")
+        for name in ("distance_cap", "vehicle_length", "vehicle_width", "max_speed"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{path}: {name} must be positive")
+        if self.lateral_weight < 0 or self.min_gap < 0:
+            raise ConfigError(f"{path}: lateral_weight and min_gap must be non-negative")
+        if not 0.0 <= self.rear_weight <= 1.0:
+            raise ConfigError(f"{path}: rear_weight must be in [0, 1], got {self.rear_weight!r}")
+
+    @property
+    def steps(self) -> int:
+        """T, the number of reward steps."""
+        return int(round(self.horizon / self.dt))
+
+
 @dataclass(frozen=True)
 class BeliefConfig(CheckedConfig):
     """Particle belief over φ (DESIGN.md item 9)."""
 
-    num_particles: int = 100  # M
-    prior_mean: tuple[float, float, float] = (0.35, 0.45, 0.25)  # φ̂, between aggressive and defensive
-    # diagonal of Σ^½. Wide on φ2 (safety), narrow on φ1, φ3: the paper estimates
-    # the safety weight, the one feature the ego's motion can reveal; a wide φ1
-    # prior would make most of the information plan-independent.
+    num_particles: int = 100  # M (with prior "types", a multiple of the number of types)
+    # the prior over φ: "gaussian", one N(prior_mean, diag(prior_std²)) cloud; "types",
+    # a mixture of the driver types below, num_particles / C particles per type, each
+    # type's mass kept through resampling (a regime-switching filter: a type the
+    # evidence has all but ruled out is still there when a driver switches to it).
+    # "types" with observation "driver" reads the lane-change drivers far better
+    # (docs/evaluation.md#the-belief-as-an-estimator), but the planner reads the belief
+    # through its own reward model, and with it A.1 merges behind the last car
+    prior: Literal["gaussian", "types"] = "gaussian"
+    # [φ] the types' mean φ, C of them: the Monte Carlo scenes' aggressive and defensive
+    # means (paper Sec. V)
+    type_means: tuple[tuple[float, float, float], ...] = (PHI_AGGRESSIVE_MC, PHI_DEFENSIVE)
+    type_std: float = 0.05  # [-] std of each φ component around its type's mean (the scenes' draws)
+    type_probs: tuple[float, ...] = (0.5, 0.5)  # [-] prior probability of each type
+    prior_mean: tuple[float, float, float] = (0.35, 0.45, 0.25)  # φ̂ of prior "gaussian", between the types
+    # diagonal of Σ^½ of prior "gaussian". Wide on φ2 (safety), narrow on φ1, φ3:
+    # the paper estimates the safety weight, the one feature the ego's motion can
+    # reveal; a wide φ1 prior would make most of the information plan-independent.
     prior_std: tuple[float, float, float] = (0.05, 0.2, 0.05)
     resample_threshold: float = 0.5  # resample when ESS < threshold * M
     jitter_std: float = 0.02  # std of the jitter added on resampling
-    # The filter's transition: each step a driver's φ is redrawn from the prior with
-    # this probability (else kept), so a switch of behaviour is a jump the filter
-    # can follow within steps; jitter alone moves a narrowed cloud by ~0.005 per
-    # step (B.2, measured). 0 = φ constant. 0.05: at 0.03 A.1 merged behind the
-    # last vehicle, at 0.04 B.2's φ̂₂ fell by 0.19 within 1 s of the switch, at
-    # 0.05 by 0.30 (docs/scenarios.md).
+    # The filter's transition, the hazard of a switch: each step (dt) a driver's φ is
+    # redrawn from the prior (with prior "types", its type from type_probs) with this
+    # probability, else kept. 0 = φ constant. Prior "gaussian": 0.05, because it has
+    # no type to jump to and jitter alone moves a narrowed cloud by ~0.005 per step
+    # (B.2's switch went unseen); at 0.03 A.1 merged behind the last vehicle, at 0.04
+    # B.2's φ̂₂ fell by 0.19 within 1 s of the switch, at 0.05 by 0.30
+    # (docs/scenarios.md). Prior "types" wants ten times less (0.005; the types
+    # keep their particles, and the evidence moves the mass between them).
     switch_rate: float = 0.05
     # p_k inside p̂_k(φ) in the update: "uniform" (1/K) or "predictor" (the
     # prediction's own p_k). A predictor's p_k that already follows the observed
@@ -262,13 +338,21 @@ class BeliefConfig(CheckedConfig):
     # its leader reads as yielding to the ego (A.2's aggressive trailing driver,
     # behind the yielding middle one, rose to φ̂₂ 0.72).
     leader_gap: Optional[float] = 2.0
-    # the belief's observation model: "prediction" (the planner's prediction and
-    # its mode likelihoods) or "speed_modes" (a glk_speed predictor of its own with
-    # the accelerations and speed std below; its modes resolve the ±0.5 m/s² steps
-    # the reward drivers take, which the planner's ±1.5 m/s² modes read as holding)
-    observation: Literal["prediction", "speed_modes"] = "speed_modes"
+    # the belief's observation model: "speed_modes" (a glk_speed predictor of its own
+    # with the accelerations and speed std below; its modes resolve the ±0.5 m/s²
+    # steps the reward drivers take, which the planner's ±1.5 m/s² modes read as
+    # holding), "prediction" (the planner's prediction and its mode likelihoods) or
+    # "driver" (the drivers' own reward model, the one the lane-change scenes'
+    # drivers act on: a Boltzmann choice among its candidate accelerations, scored
+    # on each agent's observed speed; the model's settings in ``driver``)
+    observation: Literal["speed_modes", "driver", "prediction"] = "speed_modes"
+    driver: DriverConfig = field(default_factory=DriverConfig)
+    # λ of observation "driver" [1/reward]: P(a | φ) ∝ exp(λ φᵀ F_a) over the candidates
+    driver_rationality: float = 10.0
     observation_accelerations: tuple[float, ...] = (-1.5, -0.5, 0.0, 0.5, 1.5)
-    observation_speed_sigma: float = 0.02  # [m/s]
+    # [m/s] std of the observed speed about a mode's or candidate's (observations
+    # "speed_modes" and "driver")
+    observation_speed_sigma: float = 0.02
 
     def check(self, path: str) -> None:
         _positive(path, "num_particles", self.num_particles)
@@ -290,13 +374,30 @@ class BeliefConfig(CheckedConfig):
                                   f"got {v}")
         if self.leader_gap is not None:
             _non_negative(path, "leader_gap", self.leader_gap)
-        if self.observation not in ("prediction", "speed_modes"):
-            raise ConfigError(f"{path}.observation: expected 'prediction' or 'speed_modes', got {self.observation!r}")
+        _positive(path, "driver_rationality", self.driver_rationality)
+        self._check_types(path)
         acc = self.observation_accelerations
         if not 2 <= len(acc) < 50 or any(b <= a for a, b in zip(acc, acc[1:])):
             # < 50: the observer's mode floor (0.02) must stay below 1 / K
             raise ConfigError(f"{path}.observation_accelerations: expected 2 to 49 ascending distinct values, got {acc}")
         _positive(path, "observation_speed_sigma", self.observation_speed_sigma)
+
+    def _check_types(self, path: str) -> None:
+        C = len(self.type_means)
+        if C < 1:
+            raise ConfigError(f"{path}.type_means: expected at least one type, got none")
+        lo, hi = self.phi_bounds
+        for c, m in enumerate(self.type_means):
+            if not all(lo <= v <= hi for v in m):
+                raise ConfigError(f"{path}.type_means[{c}]: expected values within phi_bounds {self.phi_bounds}, got {m}")
+        _positive(path, "type_std", self.type_std)
+        if len(self.type_probs) != C:
+            raise ConfigError(f"{path}.type_probs: expected {C} values (one per type_means), got {len(self.type_probs)}")
+        if any(not p > 0 for p in self.type_probs) or abs(sum(self.type_probs) - 1.0) > 1e-6:
+            raise ConfigError(f"{path}.type_probs: expected positive values summing to 1, got {self.type_probs}")
+        if self.prior == "types" and self.num_particles % C:
+            raise ConfigError(f"{path}.num_particles: expected a multiple of the {C} types with prior 'types', "
+                              f"got {self.num_particles}")
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,8 @@ from torchprobe.config import ConfigError
 from torchprobe.envs import LANE_CHANGE_ID, LANE_CHANGE_SCENE_IDS, make_env, register_envs
 from torchprobe.envs.lane_change import SCENES, LaneChangeConfig, LaneChangeEnv, lane_change_scene
 from torchprobe.envs.observe import HistoryBuffer, observe, stack_observations
-from torchprobe.envs.reward_driver import PHI_AGGRESSIVE, PHI_DEFENSIVE, DriverConfig
+from torchprobe.config import DriverConfig
+from torchprobe.driver_model import PHI_AGGRESSIVE, PHI_DEFENSIVE
 
 ONE_AGENT = dict(num_agents=1, agent_x=(50.0,), agent_speed=(6.0,))
 

@@ -8,8 +8,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from torchprobe.envs.reward_driver import (PHI_AGGRESSIVE, PHI_DEFENSIVE, DriverConfig, RewardDriver,
-                                           choose_acceleration, driver_features)
+from torchprobe.config import DriverConfig
+from torchprobe.driver_model import PHI_AGGRESSIVE, PHI_DEFENSIVE, candidate_motion, choose_acceleration, driver_features
+from torchprobe.envs.reward_driver import RewardDriver
 
 CFG = DriverConfig()
 V_BAR = 6.0
@@ -134,9 +135,8 @@ def test_never_plans_into_a_leader():
 
 
 def test_speed_never_negative_in_candidate_model():
-    from torchprobe.envs.reward_driver import _candidate_motion
     tau = 0.1 * np.arange(1, 31)
-    s, v = _candidate_motion(np.array([0.0]), np.array([2.0]), np.array([-5.0, 0.0, 3.0]), tau, 40.0)
+    s, v = candidate_motion(np.array([0.0]), np.array([2.0]), np.array([-5.0, 0.0, 3.0]), tau, 40.0)
     assert np.all(v >= 0.0)
     # braking at 5 m/s² from 2 m/s stops after 0.4 m and stays there
     np.testing.assert_allclose(s[0, 0, 5:], 0.4, atol=1e-12)

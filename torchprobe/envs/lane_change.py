@@ -47,11 +47,12 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.graphics import VehicleGraphics
 from highway_env.vehicle.kinematics import Vehicle
 
-from ..config import ConfigError
+from ..config import ConfigError, DriverConfig
+from ..driver_model import PHI_AGGRESSIVE, PHI_AGGRESSIVE_MC, PHI_DEFENSIVE
 from .observe import vehicle_state
+from .reward_driver import RewardDriver
 from .scene_config import SceneConfigMixin, check_finite_fields
 from .scene_env import SceneEnv
-from .reward_driver import PHI_AGGRESSIVE, PHI_DEFENSIVE, DriverConfig, RewardDriver
 
 #: Lane width of highway-env's straight road [m].
 LANE_WIDTH = float(AbstractLane.DEFAULT_WIDTH)
@@ -96,7 +97,7 @@ class Randomization:
     position_jitter: float = 3.0  # [m] half-width of a uniform offset added to every initial x (agents and ego)
     speed_jitter: float = 1.0  # [m/s] half-width of a uniform offset added to every initial speed
     p_defensive: float = 0.5  # [-] probability that an agent is defensive (else aggressive), per agent
-    phi_aggressive: tuple[float, float, float] = (0.5, 0.3, 0.3)  # mean φ of an aggressive agent (paper Sec. V-C)
+    phi_aggressive: tuple[float, float, float] = PHI_AGGRESSIVE_MC  # mean φ of an aggressive agent (paper Sec. V-C)
     phi_defensive: tuple[float, float, float] = PHI_DEFENSIVE  # mean φ of a defensive agent
     phi_std: float = 0.05  # [-] std of the Gaussian around the mean, per component
     phi_min: float = 0.0  # [-] draws are clipped below at this (a negative weight would invert a feature)

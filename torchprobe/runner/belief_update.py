@@ -52,10 +52,12 @@ import torch
 from ..behaviour import boltzmann_log_likelihood, reward_features
 from ..belief import (gaussian_log_pdf_2d, init_belief, observation_log_likelihood, rejuvenate, reweight,
                       systematic_resample)
+from ..belief_types import init_type_belief, resample_within_types, switch_types
 from ..config import BeliefConfig, ObjectiveConfig
 from ..observation import KEEP, SceneObservation
 from ..predictors.lanes import interpolate_polyline, project_to_polyline, segments
 from ..types import AgentReference, GaussianMixture, ParticleBelief
+from .driver_likelihood import LaneSnapshot, driver_log_likelihood
 from .leaders import leader_feasible_modes
 
 Tensor = torch.Tensor
@@ -65,8 +67,13 @@ def initial_belief(cfg: BeliefConfig, num_agents: int, generators: Sequence[torc
                    dtype=torch.float32, device="cpu") -> ParticleBelief:
     """Prior belief N(φ̂, diag(std²)) for each scene, one generator per scene (on
     ``device``; drawn in float64, then cast). Particles (B = len(generators), N, M, D)."""
-    mean, cov = prior_mean_cov(cfg, device=device)
-    rows = [init_belief(mean, cov, 1, num_agents, cfg.num_particles, generator=g) for g in generators]
+    if cfg.prior == "types":
+        means, probs = type_prior(cfg, device=device)
+        rows = [init_type_belief(means, cfg.type_std, probs, 1, num_agents, cfg.num_particles, generator=g)
+                for g in generators]
+    else:
+        mean, cov = prior_mean_cov(cfg, device=device)
+        rows = [init_belief(mean, cov, 1, num_agents, cfg.num_particles, generator=g) for g in generators]
     particles = _bounded(torch.cat([r.particles for r in rows]), cfg)
     return ParticleBelief(particles=particles.to(device=device, dtype=dtype),
                           log_weights=torch.cat([r.log_weights for r in rows]).to(device=device, dtype=dtype))
@@ -81,6 +88,12 @@ def prior_mean_cov(cfg: BeliefConfig, dtype=torch.float64, device="cpu") -> tupl
     """The prior N(φ̂, diag(std²)): mean (D,), covariance (D, D)."""
     mean = torch.tensor(cfg.prior_mean, dtype=dtype, device=device)
     return mean, torch.diag(torch.tensor(cfg.prior_std, dtype=dtype, device=device) ** 2)
+
+
+def type_prior(cfg: BeliefConfig, dtype=torch.float64, device="cpu") -> tuple[Tensor, Tensor]:
+    """The types prior's means (C, D) and probabilities (C,)."""
+    return (torch.tensor(cfg.type_means, dtype=dtype, device=device),
+            torch.tensor(cfg.type_probs, dtype=dtype, device=device))
 
 
 def update_mode_probs(prediction: GaussianMixture, cfg: BeliefConfig, vehicle_length: float,
@@ -134,6 +147,16 @@ def agent_reference(obs: SceneObservation, v_bar: Tensor | float, horizon: int, 
     cv = cur[..., None, :2] + (v[..., None] * t)[..., None] * heading
     path = torch.where(lane_ok[..., None, None], lane_path, cv)
     return AgentReference(speed=v, path=path)
+
+
+@dataclass
+class DriverEvidence:
+    """What observation "driver" scores: the road one step ago, as each agent saw
+    it (:func:`~torchprobe.runner.driver_likelihood.lane_snapshot`), and the agents'
+    speeds now, (B, N) [m/s]."""
+
+    snapshot: LaneSnapshot
+    speed_now: Tensor
 
 
 @dataclass
@@ -213,10 +236,13 @@ def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: A
                   observed: Tensor, observed_mask: Tensor, cfg: BeliefConfig, objective: ObjectiveConfig,
                   generators: Sequence[torch.Generator], mode_log_likelihood: Optional[Tensor] = None,
                   mode_mask: Optional[Tensor] = None, vehicle_length: float = 5.0,
-                  vehicle_width: float = 2.0) -> tuple[ParticleBelief, BeliefStep]:
-    """One filter step: the switch transition (``cfg.switch_rate``), reweight by
-    :func:`belief_log_likelihood` on :func:`update_mode_probs`, then systematic
-    resampling with jitter below the ESS threshold, scene by scene with its own
+                  vehicle_width: float = 2.0,
+                  driver_evidence: Optional[DriverEvidence] = None) -> tuple[ParticleBelief, BeliefStep]:
+    """One filter step: the switch transition (``cfg.switch_rate``), reweight by the
+    observation model (``cfg.observation``: :func:`driver_log_likelihood` on
+    ``driver_evidence``, else :func:`belief_log_likelihood` on
+    :func:`update_mode_probs`), then resampling with jitter below the ESS
+    threshold (with prior "types", within each type), scene by scene with its own
     generator (``generators[b]`` for row b), and the particles kept in
     ``cfg.phi_bounds``.
 
@@ -226,23 +252,32 @@ def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: A
     """
     B, N, M, _ = belief.particles.shape
     mask = observed_mask & prediction.mask & torch.isfinite(observed).all(-1)
-    if cfg.switch_rate > 0 and B:
-        mean, cov = prior_mean_cov(cfg, belief.particles.dtype, belief.particles.device)
-        rows = [rejuvenate(ParticleBelief(belief.particles[i:i + 1], belief.log_weights[i:i + 1]), mean, cov,
-                           cfg.switch_rate, generator=generators[i], mask=mask[i:i + 1]) for i in range(B)]
-        belief = ParticleBelief(_bounded(torch.cat([r.particles for r in rows]), cfg),
-                                torch.cat([r.log_weights for r in rows]))
-    prediction = update_mode_probs(prediction, cfg, vehicle_length, vehicle_width)
-    ll = belief_log_likelihood(belief, prediction, agents, ego_path, observed, objective, mode_log_likelihood,
-                               mode_mask)
-    ll = torch.where(mask[..., None] & torch.isfinite(ll), ll, torch.zeros_like(ll))
+    driver = cfg.observation == "driver"
+    if driver:
+        if driver_evidence is None:
+            raise ValueError("driver_evidence: observation 'driver' needs the last step's road and the speeds now")
+        mask = mask & driver_evidence.snapshot.ok.to(mask.device) & torch.isfinite(driver_evidence.speed_now)
+    belief = _transition(belief, cfg, generators, mask)
+    if driver:
+        ll = driver_log_likelihood(driver_evidence.snapshot, belief.particles, agents.speed, driver_evidence.speed_now,
+                                   cfg.driver, cfg.driver_rationality, cfg.observation_speed_sigma, objective.dt)
+    else:
+        prediction = update_mode_probs(prediction, cfg, vehicle_length, vehicle_width)
+        ll = belief_log_likelihood(belief, prediction, agents, ego_path, observed, objective, mode_log_likelihood,
+                                   mode_mask)
+    ll = torch.where(mask[..., None] & torch.isfinite(ll), ll.to(belief.log_weights.dtype), torch.zeros_like(ll))
     post = reweight(belief, ll, mask)
     ess = torch.exp(-torch.logsumexp(2.0 * post.log_weights, dim=-1))
     parts, lws, res = [], [], []
+    C = len(cfg.type_means)
     for i in range(B):
         row = ParticleBelief(post.particles[i:i + 1], post.log_weights[i:i + 1])
-        new, did = systematic_resample(row, generator=generators[i], jitter_std=cfg.jitter_std,
-                                       threshold=cfg.resample_threshold, mask=mask[i:i + 1])
+        if cfg.prior == "types":
+            new, did = resample_within_types(row, C, generator=generators[i], jitter_std=cfg.jitter_std,
+                                             threshold=cfg.resample_threshold, mask=mask[i:i + 1])
+        else:
+            new, did = systematic_resample(row, generator=generators[i], jitter_std=cfg.jitter_std,
+                                           threshold=cfg.resample_threshold, mask=mask[i:i + 1])
         parts.append(new.particles)
         lws.append(new.log_weights)
         res.append(did)
@@ -251,6 +286,24 @@ def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: A
     resampled = torch.cat(res) if B else torch.zeros(0, N, dtype=torch.bool)
     return out, BeliefStep(log_likelihood=ll, updated=mask, resampled=resampled, ess=ess)
 
+
+
+def _transition(belief: ParticleBelief, cfg: BeliefConfig, generators: Sequence[torch.Generator],
+                mask: Tensor) -> ParticleBelief:
+    """The switch transition of the rows in ``mask (B, N)``, row by row with its generator."""
+    B = belief.particles.shape[0]
+    if not (cfg.switch_rate > 0 and B):
+        return belief
+    dtype, device = belief.particles.dtype, belief.particles.device
+    if cfg.prior == "types":
+        means, probs = type_prior(cfg, dtype, device)
+        step = lambda row, g, m: switch_types(row, means, cfg.type_std, probs, cfg.switch_rate, g, m)  # noqa: E731
+    else:
+        mean, cov = prior_mean_cov(cfg, dtype, device)
+        step = lambda row, g, m: rejuvenate(row, mean, cov, cfg.switch_rate, g, m)  # noqa: E731
+    rows = [step(ParticleBelief(belief.particles[i:i + 1], belief.log_weights[i:i + 1]), generators[i], mask[i:i + 1])
+            for i in range(B)]
+    return ParticleBelief(_bounded(torch.cat([r.particles for r in rows]), cfg), torch.cat([r.log_weights for r in rows]))
 
 
 def belief_mode_probs(belief: ParticleBelief, prediction: GaussianMixture, agents: AgentReference,

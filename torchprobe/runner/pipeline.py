@@ -33,8 +33,9 @@ from ..observation import SceneObservation
 from ..planner import PlanResult, braking_plan, shift_controls
 from ..predictors import Predictor, PredictorOutput
 from ..types import AgentReference, EgoState, GaussianMixture
-from .belief_update import (agent_reference, belief_mode_probs, belief_observer, executed_ego_path, initial_belief,
-                            intended_ego_path, update_belief)
+from .belief_update import (DriverEvidence, agent_reference, belief_mode_probs, belief_observer, executed_ego_path,
+                            initial_belief, intended_ego_path, update_belief)
+from .driver_likelihood import LaneSnapshot, lane_snapshot
 
 Tensor = torch.Tensor
 
@@ -75,6 +76,8 @@ class RowState:
         prev_agents: AgentReference of the last step; prev_path (B, T, 2) the last plan.
         warm: (B, T, 2) the last plan's controls shifted one step (the warm start).
         chosen: (B,) the candidate reference committed to (-1: none yet).
+        prev_snapshot: the last observation in each agent's lane frame (the belief's
+            observation "driver" scores what the drivers did since), else None.
     """
 
     index: list
@@ -88,6 +91,7 @@ class RowState:
     prev_path: Optional[Tensor] = None
     warm: Optional[Tensor] = None
     chosen: Optional[Tensor] = None
+    prev_snapshot: Optional[LaneSnapshot] = None
 
     def take(self, keep: list[int]) -> "RowState":
         idx = torch.tensor(keep, dtype=torch.long)
@@ -207,16 +211,21 @@ class PlanningPipeline:
         not predicted there). ``vehicle_length`` / ``vehicle_width`` [m]: the
         bodies' size, for the leader gap.
         """
-        if rows.prev_pred is not None:
+        driver = self.belief_cfg.observation == "driver"
+        if rows.prev_pred is not None and (not driver or rows.prev_snapshot is not None):
             seen = obs.agent_mask & obs.history_mask[:, :, -1]
             if exclude is not None:
                 seen = seen & ~exclude
             path = executed_ego_path(rows.prev_path, obs.ego[:, :2])
             before = rows.prev_pred if self.observer is None else rows.prev_obs_pred
+            evidence = DriverEvidence(rows.prev_snapshot, obs.current[..., 3]) if driver else None
             rows.belief, _ = update_belief(rows.belief, before, rows.prev_agents, path, obs.current[..., :2], seen,
                                            self.belief_cfg, self.objective, generators,
                                            pred.seen_by.mode_log_likelihood, pred.seen_by.mode_log_likelihood_mask,
-                                           vehicle_length=vehicle_length, vehicle_width=vehicle_width)
+                                           vehicle_length=vehicle_length, vehicle_width=vehicle_width,
+                                           driver_evidence=evidence)
+        if driver:
+            rows.prev_snapshot = lane_snapshot(obs)
         rows.pred_state = pred.out.state
         if self.observer is not None:
             rows.obs_state, rows.prev_obs_pred = pred.seen_by.state, pred.seen_by.mixture
