@@ -117,6 +117,14 @@ def test_wrong_type(data, field):
     ({"belief": {"observation_accelerations": [0.5]}}, "belief.observation_accelerations"),
     ({"belief": {"observation_speed_sigma": 0.0}}, "belief.observation_speed_sigma"),
     ({"belief": {"prior_mean": [0.35, 1.2, 0.25]}}, "belief.prior_mean[1]"),
+    ({"belief": {"prior": "types", "num_particles": 99}}, "belief.num_particles"),
+    ({"belief": {"type_probs": [0.5, 0.6]}}, "belief.type_probs"),
+    ({"belief": {"type_probs": [1.0]}}, "belief.type_probs"),
+    ({"belief": {"type_means": [[0.5, 0.3, 1.3], [0.2, 0.6, 0.2]]}}, "belief.type_means[0]"),
+    ({"belief": {"type_std": 0.0}}, "belief.type_std"),
+    ({"belief": {"driver_rationality": 0.0}}, "belief.driver_rationality"),
+    ({"belief": {"driver": {"horizon": 0.25}}}, "belief.driver"),
+    ({"belief": {"observation": "drivers"}}, "belief.observation"),
 ])
 def test_out_of_range(data, field):
     with pytest.raises(ConfigError) as ei:

@@ -133,3 +133,21 @@ def test_closed_loop_with_the_driver_model_batched_equals_alone():
         assert np.array_equal(r.p_defensive, alone.p_defensive)
     moved = np.abs(both[0].p_defensive[-1] - 0.5).max()
     assert moved > 0.2  # 2.5 s of drivers settling to their speeds says something about their type
+
+
+def test_update_refuses_the_driver_model_without_its_evidence():
+    from torchprobe.config import BeliefConfig, ObjectiveConfig
+    from torchprobe.runner.belief_update import initial_belief, update_belief
+    from torchprobe.types import AgentReference, GaussianMixture
+
+    T = 25
+    cfg = BeliefConfig(observation="driver", prior="types", num_particles=10)
+    belief = initial_belief(cfg, 1, [torch.Generator().manual_seed(0)], dtype=torch.float64)
+    pred = GaussianMixture(torch.zeros(1, 1, 3, T, 2, dtype=torch.float64),
+                           torch.eye(2, dtype=torch.float64).expand(1, 1, 3, T, 2, 2).clone(),
+                           torch.full((1, 1, 3), 1 / 3, dtype=torch.float64), torch.ones(1, 1, dtype=torch.bool))
+    agents = AgentReference(torch.full((1, 1), 6.0, dtype=torch.float64), torch.zeros(1, 1, T, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="driver_evidence"):
+        update_belief(belief, pred, agents, torch.zeros(1, T, 2, dtype=torch.float64),
+                      torch.zeros(1, 1, 2, dtype=torch.float64), torch.ones(1, 1, dtype=torch.bool), cfg,
+                      ObjectiveConfig(), [torch.Generator().manual_seed(1)])
