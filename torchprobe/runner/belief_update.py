@@ -34,6 +34,12 @@ Three departures from that plain filter, each measured on the paper's scenes
 
 Particles are kept in ``phi_bounds``.
 
+Opt-in instead (measured in docs/evaluation.md#the-drivers-own-model-as-the-belief):
+``observation: driver`` scores the drivers with their own reward model
+(:mod:`.driver_likelihood`) instead of the modes above, and ``prior: types``
+holds a set of particles per driver type, the switch transition a Markov chain
+over the type (:mod:`torchprobe.belief_types`).
+
 Randomness comes from one ``torch.Generator`` per scene, consumed row by row,
 so a scene's belief does not depend on which other scenes share its batch, as
 long as the batch has as many agent slots (the draws are per slot: a batch
@@ -65,8 +71,9 @@ Tensor = torch.Tensor
 
 def initial_belief(cfg: BeliefConfig, num_agents: int, generators: Sequence[torch.Generator],
                    dtype=torch.float32, device="cpu") -> ParticleBelief:
-    """Prior belief N(φ̂, diag(std²)) for each scene, one generator per scene (on
-    ``device``; drawn in float64, then cast). Particles (B = len(generators), N, M, D)."""
+    """The prior belief of each scene (``cfg.prior``: N(φ̂, diag(std²)), or the types'
+    mixture), one generator per scene (on ``device``; drawn in float64, then cast).
+    Particles (B = len(generators), N, M, D)."""
     if cfg.prior == "types":
         means, probs = type_prior(cfg, device=device)
         rows = [init_type_belief(means, cfg.type_std, probs, 1, num_agents, cfg.num_particles, generator=g)
