@@ -58,7 +58,9 @@ def test_switch_rejects_bad_rates_and_leaves_masked_rows():
     out = switch_types(b, MEANS, 0.05, PROBS, 0.2, mask=torch.tensor([[True], [False]]))
     assert torch.equal(out.particles[1], b.particles[1]) and torch.equal(out.log_weights[1], b.log_weights[1])
     assert not torch.equal(out.particles[0], b.particles[0])
-    assert FRESH_SHARE * 10 == pytest.approx(1.0)  # one of the 10 particles of a set
+    # in the transitioned row, round(FRESH_SHARE * 10) = 1 particle of each set of 10 is redrawn
+    changed = (out.particles[0, 0] != b.particles[0, 0]).any(-1).reshape(2, 10).sum(-1)
+    assert changed.tolist() == [round(FRESH_SHARE * 10)] * 2
 
 
 def _hmm_forward(lik: np.ndarray, rate: float, q: np.ndarray, pi0: np.ndarray) -> np.ndarray:

@@ -182,4 +182,3 @@ def observation_log_likelihood(log_p_hat: Tensor, observed: Tensor, means: Tenso
     """
     log_obs = gaussian_log_pdf_2d(observed[:, :, None], means, covs)  # (B, N, K)
     return torch.logsumexp(log_p_hat + log_obs[:, :, None, :], dim=-1)
-

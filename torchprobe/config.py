@@ -301,7 +301,7 @@ class BeliefConfig(CheckedConfig):
     # type's mass kept through resampling (a regime-switching filter: a type the
     # evidence has all but ruled out is still there when a driver switches to it).
     # "types" with observation "driver" reads the lane-change drivers far better
-    # (docs/evaluation.md#the-belief-as-an-estimator), but the planner reads the belief
+    # (docs/evaluation.md#the-drivers-own-model-as-the-belief), but the planner reads the belief
     # through its own reward model, and with it A.1 and A.2 merge behind the last car
     prior: Literal["gaussian", "types"] = "gaussian"
     # [φ] the types' mean φ, C of them: the Monte Carlo scenes' aggressive and defensive

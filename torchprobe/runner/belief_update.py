@@ -302,14 +302,15 @@ def _transition(belief: ParticleBelief, cfg: BeliefConfig, generators: Sequence[
     if not (cfg.switch_rate > 0 and B):
         return belief
     dtype, device = belief.particles.dtype, belief.particles.device
-    if cfg.prior == "types":
-        means, probs = type_prior(cfg, dtype, device)
-        step = lambda row, g, m: switch_types(row, means, cfg.type_std, probs, cfg.switch_rate, g, m)  # noqa: E731
-    else:
-        mean, cov = prior_mean_cov(cfg, dtype, device)
-        step = lambda row, g, m: rejuvenate(row, mean, cov, cfg.switch_rate, g, m)  # noqa: E731
-    rows = [step(ParticleBelief(belief.particles[i:i + 1], belief.log_weights[i:i + 1]), generators[i], mask[i:i + 1])
-            for i in range(B)]
+    types = cfg.prior == "types"
+    a, b = type_prior(cfg, dtype, device) if types else prior_mean_cov(cfg, dtype, device)
+    rows = []
+    for i in range(B):
+        row = ParticleBelief(belief.particles[i:i + 1], belief.log_weights[i:i + 1])
+        if types:  # a = the types' means, b = their probabilities
+            rows.append(switch_types(row, a, cfg.type_std, b, cfg.switch_rate, generators[i], mask[i:i + 1]))
+        else:  # a = the prior's mean, b = its covariance
+            rows.append(rejuvenate(row, a, b, cfg.switch_rate, generators[i], mask[i:i + 1]))
     return ParticleBelief(_bounded(torch.cat([r.particles for r in rows]), cfg), torch.cat([r.log_weights for r in rows]))
 
 
