@@ -451,7 +451,9 @@ class SafetyConfig(CheckedConfig):
     still stop, braking at its bound, behind every mode ahead of it: RSS's
     longitudinal distance with no response time), and a final check of the
     returned plan (exact oriented boxes along the horizon, and the terminal
-    condition), which falls back to braking in the lane when no solved plan passes.
+    condition). Where no solved plan passes, the planner drives straight ahead at a
+    constant acceleration: the first of gentle braking, holding the speed, braking at
+    the bound and clearing ahead that passes (:func:`torchprobe.planner.escape_plan`).
     """
 
     enabled: bool = True

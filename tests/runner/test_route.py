@@ -52,10 +52,16 @@ def _straight(length=200.0):
 def test_stop_candidate_stops_at_the_line_when_it_can():
     # 6 m/s, 6 m to the stop point: stopping there needs 3 m/s² (> accel 2, < brake 5)
     ego = torch.tensor([[0.0, 0.0, 0.0, 6.0]], dtype=torch.float64)
-    ref = route_reference(ego, _straight()[None], 50, 0.1, 6.0, accel=2.0, stop=torch.tensor([6.0]), brake=5.0)
+    ref = route_reference(ego, _straight()[None], 50, 0.1, 6.0, accel=2.0, stop=torch.tensor([6.0]), brake=5.0,
+                          box_fraction=0.5)
     go, slow, stop = ref[0, :, -1]
     assert float(stop[3]) == 0.0 and 5.7 <= float(stop[0]) <= 6.3  # stands at the line (to within a few dm)
     assert float(go[3]) == 6.0 and float(slow[3]) == 3.0  # go and slow enter the box as before
+    # the default box_fraction (0.75) holds "slow" (half the route speed) to the line as well: go or wait
+    ref = route_reference(ego, _straight()[None], 50, 0.1, 6.0, accel=2.0, stop=torch.tensor([6.0]), brake=5.0)
+    go, slow, stop = ref[0, :, -1]
+    assert float(go[3]) == 6.0 and float(slow[3]) == 0.0 and float(stop[3]) == 0.0
+    assert 5.7 <= float(slow[0]) <= 6.3
     # never slower than braking at the 3 m/s² the line needs
     v = ref[0, 2, :, 3]
     assert float((v[:-1] - v[1:]).max()) <= 3.0 * 0.1 + 1e-9

@@ -175,6 +175,51 @@ def test_fallback_brakes_within_the_bounds_and_layer_off_changes_nothing_else():
     assert not bool(r.diagnostics.safety_intervened[0]) and bool(r.diagnostics.safety_ok[0])
 
 
+# (follower x, follower speed) -> the escape: the ego at 8 m/s, 3 m of bumper gap to a
+# follower guarded for 1 s. Worked out by hand with the Euler steps over that second:
+# braking at 3 covers 6.65 m, holding 8 m, the bound 5.75 m, +3 m/s² 9.35 m.
+ESCAPES = [
+    ((-8.0, 12.0), 3.0),   # only clearing ahead leaves the follower room (12 - 9.35 < 3)
+    ((-8.0, 10.0), 0.0),   # holding the speed does (10 - 8 < 3); braking at 3 does not (10 - 6.65 > 3)
+    ((-40.0, 8.0), -3.0),  # far behind: the gentle braking, first in the order
+]
+
+
+@pytest.mark.parametrize("follower, want", ESCAPES)
+def test_escape_takes_the_first_fallback_that_passes(follower, want):
+    from torchprobe.planner.fallback import constant_plan, escape_plan, fallback_accels
+
+    x, v = follower
+    s = lane_scene([(x, 0.0, v)], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.0, 8.0))
+    esc = escape_plan(s.ego.state, s.prediction, CFG, fallback_accels(3.0, 5.0, 3.0), 5.0, 0.1)
+    assert float(esc.accel[0]) == want and bool(esc.ok[0])
+    assert torch.allclose(esc.controls[0, :, 0], torch.full((25,), want, dtype=torch.float64))
+    assert not _overlaps(esc.states, s.prediction, CFG)[0]
+    # the check fails each fallback before it in the order
+    for a in fallback_accels(3.0, 5.0, 3.0)[:fallback_accels(3.0, 5.0, 3.0).index(want)]:
+        assert not bool(check_plans(constant_plan(s.ego.state, 25, 0.1, a)[1], s.prediction, CFG, 5.0, 0.1).ok[0])
+
+
+def test_escape_without_a_passing_fallback_brakes_at_the_bound_and_batches():
+    from torchprobe.planner.fallback import escape_plan, fallback_accels
+
+    # a car standing 6 m ahead of an ego at 10 m/s: every fallback hits it, braking hardest least
+    stand = lane_scene([(6.0, 0.0, 0.0)], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.0, 10.0))
+    esc = escape_plan(stand.ego.state, stand.prediction, CFG, fallback_accels(3.0, 5.0, 3.0), 5.0, 0.1)
+    assert not bool(esc.ok[0]) and float(esc.accel[0]) == -5.0
+    # batched = one scene at a time, over the hand cases and this one
+    scenes = [lane_scene([(x, 0.0, v)], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.0, 8.0)) for (x, v), _ in ESCAPES]
+    scenes.append(stand)
+    state = torch.cat([sc.ego.state for sc in scenes])
+    pred = GaussianMixture(*(torch.cat([getattr(sc.prediction, f) for sc in scenes])
+                             for f in ("means", "covs", "probs", "mask")))
+    both = escape_plan(state, pred, CFG, fallback_accels(3.0, 5.0, 3.0), 5.0, 0.1)
+    for b, sc in enumerate(scenes):
+        one = escape_plan(sc.ego.state, sc.prediction, CFG, fallback_accels(3.0, 5.0, 3.0), 5.0, 0.1)
+        assert torch.equal(one.states[0], both.states[b]) and float(one.accel[0]) == float(both.accel[b])
+        assert bool(one.ok[0]) == bool(both.ok[b])
+
+
 @pytest.mark.parametrize("backend", ["torch", "native"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_fused_footprint_matches_plain_torch_and_gradcheck(seed, backend):

@@ -22,7 +22,7 @@ from ..objective import Objective
 from ..safety.layer import agent_bodies, check_plans
 from ..scene import PreparedScene, prepare_scene, repeat_scene, with_reference
 from ..types import AgentReference, EgoState, GaussianMixture, ParticleBelief
-from .fallback import braking_plan
+from .fallback import braking_plan, escape_plan, fallback_accels
 from .guesses import initial_guesses
 from .inputs import check_plan_inputs
 from .squash import centre_half, squash, unsquash
@@ -246,25 +246,19 @@ class Planner:
 
     def _safety_fallback(self, scene: PreparedScene, controls: Tensor, states: Tensor, unsafe: Tensor,
                          ok: Tensor, margin: Tensor, decel: float, brake: float):
-        """Where no solved plan passed the check (``unsafe`` (B,)), brake straight
-        ahead: at ``decel`` if that passes the check, else at the braking bound.
-        Returns controls, states, intervened (B,), ok (B,), margin (B,) of what is returned."""
+        """Where no solved plan passed the check (``unsafe`` (B,)), the escape of
+        :func:`escape_plan`. Returns controls, states, intervened (B,), ok (B,), margin (B,)
+        of what is returned."""
         if not bool(unsafe.any()):
             return controls, states, unsafe, ok, margin
-        cfg, T, dt = self.cfg, scene.horizon, scene.cfg.dt
-        bodies = agent_bodies(scene.prediction.means, cfg.safety, dt)
-        left = unsafe
-        for d in sorted({decel, brake}):
-            fb_u, fb_x = braking_plan(scene.state0, T, dt, d)
-            fb = check_plans(fb_x, scene.prediction, cfg.safety, brake, dt, bodies,
-                             native=resolve(cfg.backend, fb_x.device))
-            # the gentler braking where it passes; the bound wherever nothing gentler did
-            use = left & (fb.ok | (d >= brake))
-            controls = torch.where(use[:, None, None], fb_u, controls)
-            states = torch.where(use[:, None, None], fb_x, states)
-            ok = torch.where(use, fb.ok, ok)
-            margin = torch.where(use, fb.min_margin, margin)
-            left = left & ~use
+        cfg = self.cfg
+        idx = torch.nonzero(unsafe).flatten()
+        p = scene.prediction
+        esc = escape_plan(scene.state0[idx], GaussianMixture(p.means[idx], p.covs[idx], p.probs[idx], p.mask[idx]),
+                          cfg.safety, fallback_accels(decel, brake, cfg.accel_bounds[1]), brake, scene.cfg.dt,
+                          native=resolve(cfg.backend, states.device))
+        controls, states, ok, margin = controls.clone(), states.clone(), ok.clone(), margin.clone()
+        controls[idx], states[idx], ok[idx], margin[idx] = esc.controls, esc.states, esc.ok, esc.margin
         return controls, states, unsafe, ok, margin
 
     # ------------------------------------------------------------------ solver

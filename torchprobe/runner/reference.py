@@ -139,7 +139,7 @@ class ReferenceConfig(CheckedConfig):
     # fraction of the route speed stop at the line, and once the ego can no longer
     # stop there no candidate's target is below it, so none stands in the box
     # (runner/route.py)
-    box_fraction: float = 0.5
+    box_fraction: float = 0.75
 
     def check(self, path: str) -> None:
         for name in ("progress_weight", "switch_cost"):

@@ -46,7 +46,7 @@ Tensor = torch.Tensor
 def route_reference(state0: Tensor, route: Tensor, horizon: int, dt: float, speed: Tensor | float,
                     fractions: tuple[float, ...] = (1.0, 0.5, 0.0), accel: float = 2.0,
                     lateral_time: float = 2.0, stop: Tensor | None = None, brake: float = 5.0,
-                    box_fraction: float = 0.5) -> Tensor:
+                    box_fraction: float = 0.75) -> Tensor:
     """Candidate references (B, C, T+1, 4) [x, y, heading, speed] along ``route``.
 
     Args:
