@@ -1,6 +1,6 @@
 """Native CPU kernels (C++, built with torch's extension tooling at first use).
 
-``load()`` compiles ``footprint.cpp`` once per machine and torch version into
+``load()`` compiles the C++ sources here once per machine and torch version into
 torch's extension cache (``TORCH_EXTENSIONS_DIR``, default
 ``~/.cache/torch_extensions``; the build holds a lock there, so processes that
 start together build it once and the others wait, then load it) and returns the
@@ -14,13 +14,17 @@ not), ``torch``.
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import threading
 import warnings
 from pathlib import Path
 from typing import Any, Optional
 
-_SOURCES = tuple(Path(__file__).with_name(f) for f in ("footprint.cpp", "objective.cpp", "check.cpp"))
+_SOURCES = tuple(Path(__file__).with_name(f) for f in ("footprint.cpp", "objective.cpp", "check.cpp", "solve.cpp"))
+#: headers the sources include: their digest is a build flag, so that torch's extension
+#: cache (which hashes the sources and flags only) rebuilds when a header changes
+_HEADERS = tuple(Path(__file__).with_name(f) for f in ("rows.h",))
 _lock = threading.Lock()
 _module: Any = None
 _error: Optional[str] = None
@@ -46,8 +50,9 @@ def load() -> Any:
                 import torch
 
                 # an operator library (torch.ops.torchprobe.*), not a Python module: no pybind11 to compile
+                digest = hashlib.sha1(b"".join(p.read_bytes() for p in _HEADERS)).hexdigest()[:16]
                 cpp_extension.load(name="torchprobe_native", sources=[str(p) for p in _SOURCES],
-                                   extra_cflags=["-O3"], is_python_module=False,
+                                   extra_cflags=["-O3", f"-DTORCHPROBE_HEADERS={digest}"], is_python_module=False,
                                    verbose=bool(os.environ.get("TORCHPROBE_NATIVE_VERBOSE")))
                 _module = torch.ops.torchprobe
             except Exception as e:  # no compiler, no ninja, a failed build: the torch path runs

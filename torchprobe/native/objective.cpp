@@ -10,6 +10,8 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include "rows.h"
+
 #include <algorithm>
 #include <cmath>
 #include <limits>
@@ -18,60 +20,17 @@
 namespace {
 
 template <typename scalar_t>
-inline scalar_t softplus(scalar_t z) {  // torch.nn.functional.softplus (beta 1, threshold 20)
-  return z > scalar_t(20) ? z : std::log1p(std::exp(z));
-}
-
-template <typename scalar_t>
 void barrier_rows(const scalar_t* ego, const scalar_t* risk_pos, const scalar_t* means, const scalar_t* prec,
                   const scalar_t* bures2, const scalar_t* probs, const bool* mask, int64_t B, int64_t N, int64_t K,
                   int64_t T, scalar_t alpha, scalar_t L, scalar_t beta, scalar_t* cost, scalar_t* risk,
                   scalar_t* grad) {
-  const bool on_plan = risk_pos == nullptr;
+  const int64_t NKT = N * K * T;
   at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
     for (int64_t b = b0; b < b1; ++b) {
-      scalar_t acc = 0;
-      scalar_t* gb = grad + b * T * 2;
-      for (int64_t n = 0; n < N; ++n) {
-        const bool live = mask[b * N + n];
-        for (int64_t k = 0; k < K; ++k) {
-          const int64_t bnk = (b * N + n) * K + k;
-          const scalar_t p = probs[bnk];
-          for (int64_t t = 0; t < T; ++t) {
-            const int64_t e = bnk * T + t;
-            const scalar_t mx = means[e * 2], my = means[e * 2 + 1];
-            const scalar_t dx = ego[(b * T + t) * 2] - mx, dy = ego[(b * T + t) * 2 + 1] - my;
-            const scalar_t* P = prec + e * 4;
-            const scalar_t pxx = P[0], pxy = scalar_t(0.5) * (P[1] + P[2]), pyy = P[3];
-            const scalar_t Pdx = pxx * dx + pxy * dy, Pdy = pxy * dx + pyy * dy;
-            const scalar_t m = std::sqrt(std::max(dx * Pdx + dy * Pdy, scalar_t(0)));
-            scalar_t rx = dx, ry = dy;
-            if (!on_plan) {
-              rx = risk_pos[(b * T + t) * 2] - mx;
-              ry = risk_pos[(b * T + t) * 2 + 1] - my;
-            }
-            const scalar_t W = std::sqrt(std::max(rx * rx + ry * ry + bures2[e], scalar_t(0)));
-            const scalar_t ex = std::exp(-alpha * W);
-            const scalar_t r = p * (scalar_t(1) + ex);
-            risk[e] = r;
-            if (!live) continue;
-            const scalar_t q = m - L * r;
-            acc += softplus(-beta * q);
-            // d softplus(-beta q) / dq = -beta sigmoid(-beta q); d|d|_P/dp = P d / |d|_P (0 at the kink)
-            const scalar_t s = -beta / (scalar_t(1) + std::exp(beta * q));
-            const scalar_t inv_m = m > 0 ? scalar_t(1) / m : scalar_t(0);
-            scalar_t gx = Pdx * inv_m, gy = Pdy * inv_m;
-            if (on_plan) {  // q = m - L r, dr/dp = -alpha p e d / W
-              const scalar_t kk = L * alpha * p * ex * (W > 0 ? scalar_t(1) / W : scalar_t(0));
-              gx += kk * dx;
-              gy += kk * dy;
-            }
-            gb[t * 2] += s * gx;
-            gb[t * 2 + 1] += s * gy;
-          }
-        }
-      }
-      cost[b] = acc;
+      cost[b] = torchprobe_native::soft_barrier_row<scalar_t>(
+          ego + b * T * 2, 2, risk_pos ? risk_pos + b * T * 2 : nullptr, means + b * NKT * 2, prec + b * NKT * 4,
+          bures2 + b * NKT, probs + b * N * K, mask + b * N, N, K, T, alpha, L, beta, risk + b * NKT,
+          grad + b * T * 2, 2);
     }
   });
 }
@@ -117,46 +76,11 @@ template <typename scalar_t>
 void kl_rows(const scalar_t* dist, const scalar_t* s, const scalar_t* phi, const scalar_t* lw, const scalar_t* S,
              const scalar_t* Cbar, int64_t BN, int64_t K, int64_t M, scalar_t* kl, scalar_t* pi, scalar_t* q) {
   at::parallel_for(0, BN, 1, [&](int64_t r0, int64_t r1) {
-    std::vector<scalar_t> ell(K);
+    std::vector<scalar_t> ell(K), w(M);
     for (int64_t r = r0; r < r1; ++r) {
-      const scalar_t* sr = s + r * K * M;
-      const scalar_t* cr = phi + r * M;
-      const scalar_t* lr = lw + r * M;
-      scalar_t* pr = pi + r * K * M;
-      scalar_t* qr = q + r * K * M;
-      scalar_t wL = 0;  // sum_m w_m L_m
-      for (int64_t m = 0; m < M; ++m) {
-        scalar_t top = -std::numeric_limits<scalar_t>::infinity();
-        for (int64_t k = 0; k < K; ++k) {
-          ell[k] = sr[k * M + m] + cr[m] * dist[r * K + k];
-          top = std::max(top, ell[k]);
-        }
-        scalar_t sum = 0;
-        for (int64_t k = 0; k < K; ++k) {
-          const scalar_t x = std::exp(ell[k] - top);
-          pr[k * M + m] = x;
-          sum += x;
-        }
-        const scalar_t Lm = top + std::log(sum);
-        for (int64_t k = 0; k < K; ++k) {
-          pr[k * M + m] /= sum;
-          qr[k * M + m] = ell[k] - Lm + lr[m];  // log posterior, unnormalised (normalised below)
-        }
-        wL += std::exp(lr[m]) * Lm;
-      }
-      for (int64_t k = 0; k < K; ++k) {
-        scalar_t* qk = qr + k * M;
-        scalar_t top = -std::numeric_limits<scalar_t>::infinity();
-        for (int64_t m = 0; m < M; ++m) top = std::max(top, qk[m]);
-        scalar_t z = 0;
-        for (int64_t m = 0; m < M; ++m) {
-          qk[m] = std::exp(qk[m] - top);
-          z += qk[m];
-        }
-        for (int64_t m = 0; m < M; ++m) qk[m] /= z;
-        const scalar_t log_z = top + std::log(z);
-        kl[r * K + k] = log_z - (S[r * K + k] + Cbar[r] * dist[r * K + k] - wL);
-      }
+      for (int64_t m = 0; m < M; ++m) w[m] = std::exp(lw[r * M + m]);
+      torchprobe_native::kl_agent<scalar_t>(dist + r * K, s + r * K * M, phi + r * M, lw + r * M, w.data(), S + r * K,
+                                            Cbar[r], K, M, kl + r * K, pi + r * K * M, q + r * K * M, ell.data());
     }
   });
 }

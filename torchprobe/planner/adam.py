@@ -25,6 +25,7 @@ from ..types import AgentReference, EgoState, GaussianMixture, ParticleBelief
 from .fallback import braking_plan, escape_plan, fallback_accels
 from .guesses import initial_guesses
 from .inputs import check_plan_inputs
+from .native_solve import native_solve, native_solve_applies
 from .squash import centre_half, squash, unsquash
 
 Tensor = torch.Tensor
@@ -158,7 +159,10 @@ class Planner:
         u0 = u0[:, None].expand(B, C, G, T, 2).reshape(B * C * G, T, 2)
 
         bounds = torch.tensor([cfg.accel_bounds, cfg.yaw_rate_bounds], dtype=dtype, device=device)
-        best_u, _, iters, converged, history, aux = self._solve(rows, u0, bounds)
+        if native_solve_applies(cfg, device):  # the whole solve in one C++ call; _solve is its reference
+            best_u, _, iters, converged, history, aux = native_solve(cfg, scene, rows, u0, bounds)
+        else:
+            best_u, _, iters, converged, history, aux = self._solve(rows, u0, bounds)
 
         with torch.no_grad():
             final = self.objective(rows, best_u, aux)
@@ -345,7 +349,8 @@ class Planner:
                 history.append(best_f.clone())
                 # convergence: relative decrease below tol for `patience` iterations
                 rel = (prev_f - f) / prev_f.abs().clamp_min(1.0)
-                stall = torch.where(active & (rel.abs() < cfg.tol), stall + 1, torch.zeros_like(stall))
+                # a frozen row keeps its count: converged says it stopped on the tolerance
+                stall = torch.where(active, torch.where(rel.abs() < cfg.tol, stall + 1, torch.zeros_like(stall)), stall)
                 prev_f = f
                 iters = iters + active.long()
                 active = active & (stall < cfg.patience) & finite

@@ -1,0 +1,171 @@
+"""The whole Adam solve in one native call (torchprobe/native/solve.cpp) against the
+autograd solve it replaces (Planner._solve, the terms of torchprobe/costs): the
+objective and its gradient at random points, against autograd and against central
+differences; whole solves on random scenes under every option the kernel reads;
+batch = one scene at a time; a row with NaN; what keeps the torch solve."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+import torchprobe.planner.adam as adam
+from torchprobe.config import PlannerConfig, from_dict
+from torchprobe.planner import Planner
+from torchprobe.planner.native_solve import native_objective, native_solve_applies
+from torchprobe.planner.squash import squash
+from torchprobe.scene import prepare_scene, repeat_scene, with_reference
+from torchprobe.synthetic import lane_scene, random_scene
+from torchprobe.types import EgoState, GaussianMixture
+
+VARIANTS = {
+    "default": {},
+    "reference frame": {"objective": {"utility": {"frame": "reference"}}},
+    "risk about the reference": {"objective": {"risk": {"about": "reference"}}},
+    "raw cutoff": {"objective": {"info": {"tau_scale": "raw", "tau": 0.5}}},
+    "layer off": {"safety": {"enabled": False}},
+    "no utility": {"objective": {"alpha1": 0.0}},
+    "no soft barrier": {"objective": {"alpha2": 0.0}},
+}
+
+
+def _cfg(name, over, **kw):
+    return from_dict(PlannerConfig, {"name": name, **over, **kw})
+
+
+def _rows(cfg, s, per=2):
+    """The planner's rows: each scene repeated ``per`` times, with references that differ."""
+    oc = cfg.effective_objective()
+    scene = prepare_scene(s.ego, s.reference, s.prediction, oc, s.belief if oc.alpha3 > 0 else None,
+                          s.agents if oc.alpha3 > 0 else None)
+    rows = repeat_scene(scene, per)
+    ref = rows.reference.clone()
+    ref[1::2, 1:, 1] += 1.5  # the second candidate one lane over
+    return scene, with_reference(rows, ref)
+
+
+def _bounds(cfg, dtype):
+    return torch.tensor([cfg.accel_bounds, cfg.yaw_rate_bounds], dtype=dtype)
+
+
+def _autograd(cfg, rows, z, bounds):
+    obj = adam.build_objective(dataclasses.replace(cfg, backend="torch"))
+    zz = z.clone().requires_grad_(True)
+    f = obj(rows, squash(zz, bounds), {}).total
+    (g,) = torch.autograd.grad(f.sum(), zz)
+    return f.detach(), g
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize("name", ["probing", "no_probing"])
+def test_objective_and_gradient_equal_autograd(name, variant):
+    cfg = _cfg(name, VARIANTS[variant])
+    for seed in range(3):
+        s = random_scene(4, num_agents=3, num_modes=3, horizon=25, num_particles=40, dtype=torch.float64, seed=seed)
+        scene, rows = _rows(cfg, s)
+        g = torch.Generator().manual_seed(seed)
+        z = torch.randn(8, 25, 2, generator=g, dtype=torch.float64)
+        bounds = _bounds(cfg, torch.float64)
+        f_n, g_n = native_objective(cfg, scene, rows, z, bounds)
+        f_a, g_a = _autograd(cfg, rows, z, bounds)
+        assert torch.allclose(f_n, f_a, rtol=1e-12, atol=1e-10)
+        assert torch.allclose(g_n, g_a, rtol=1e-9, atol=1e-9)
+
+
+def test_gradient_equals_central_differences_with_every_term_active():
+    # a car close ahead in the lane: the footprint and the RSS term cost something,
+    # the soft barrier and the information term too
+    s = lane_scene([(9.0, 0.3, 4.0), (14.0, 3.5, 6.0)], [(0.0, 0.0, 0.6), (-2.0, 0.0, 0.4)], ego=(0.0, 0.0, 0.0, 8.0))
+    cfg = PlannerConfig(name="probing")
+    scene, rows = _rows(cfg, s, per=1)
+    z = 0.3 * torch.randn(1, 25, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    bounds = _bounds(cfg, torch.float64)
+    f, g = native_objective(cfg, scene, rows, z, bounds)
+    obj = adam.build_objective(cfg)
+    terms = obj(rows, squash(z, bounds), {}).terms
+    assert all(float(v.abs()) > 1e-6 for v in terms.values()), terms
+    h = 1e-6
+    for t, j in [(0, 0), (3, 1), (10, 0), (17, 1), (24, 0)]:
+        e = torch.zeros_like(z)
+        e[0, t, j] = h
+        fd = (native_objective(cfg, scene, rows, z + e, bounds)[0] - native_objective(cfg, scene, rows, z - e, bounds)[0])
+        assert abs(float(fd) / (2 * h) - float(g[0, t, j])) < 1e-5 * max(1.0, abs(float(g[0, t, j])))
+
+
+def _plan_both(cfg, args, **kw):
+    a = Planner(dataclasses.replace(cfg, backend="native")).plan(*args, **kw)
+    b = Planner(dataclasses.replace(cfg, backend="torch")).plan(*args, **kw)
+    return a, b
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize("name", ["probing", "no_probing"])
+def test_solve_equals_the_autograd_solve(name, variant):
+    cfg = _cfg(name, VARIANTS[variant], iterations=25, guesses=["warm", "coast", "brake"])
+    assert native_solve_applies(dataclasses.replace(cfg, backend="native"), "cpu")
+    s = random_scene(5, num_agents=3, num_modes=3, horizon=25, num_particles=30, dtype=torch.float64, seed=11)
+    ref = torch.stack([s.reference, s.reference + torch.tensor([0.0, 3.5, 0.0, 0.0], dtype=torch.float64)], 1)
+    warm = 0.5 * torch.randn(5, 25, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    a, b = _plan_both(cfg, (s.ego, ref, s.prediction, s.belief, s.agents), warm_start=warm)
+    assert torch.allclose(a.controls, b.controls, rtol=0, atol=1e-9)
+    da, db = a.diagnostics, b.diagnostics
+    assert torch.equal(da.iterations, db.iterations) and torch.equal(da.chosen, db.chosen)
+    assert torch.equal(da.converged, db.converged) and torch.equal(da.safety_intervened, db.safety_intervened)
+    assert da.history.shape == db.history.shape
+    assert torch.allclose(da.history, db.history, rtol=1e-10, atol=1e-8)
+
+
+def test_stalled_rows_stop_and_report_converged_as_the_autograd_solve():
+    cfg = PlannerConfig(name="no_probing", iterations=60, tol=1e-2, patience=2)
+    s = random_scene(6, num_agents=2, num_modes=2, horizon=25, num_particles=20, dtype=torch.float64, seed=3)
+    a, b = _plan_both(cfg, (s.ego, s.reference, s.prediction))
+    assert bool(a.diagnostics.converged.any()) and bool((a.diagnostics.iterations < 60).all())
+    assert torch.equal(a.diagnostics.converged, b.diagnostics.converged)
+    assert torch.equal(a.diagnostics.iterations, b.diagnostics.iterations)
+    assert torch.allclose(a.controls, b.controls, rtol=0, atol=1e-9)
+
+
+def test_float32_close_to_the_autograd_solve():
+    cfg = PlannerConfig(name="probing", iterations=20)
+    s = random_scene(4, num_agents=3, num_modes=3, horizon=25, num_particles=50, dtype=torch.float32, seed=2)
+    a, b = _plan_both(cfg, (s.ego, s.reference, s.prediction, s.belief, s.agents))
+    assert (a.controls - b.controls).abs().max() < 1e-2
+    rel = (a.diagnostics.total - b.diagnostics.total).abs() / b.diagnostics.total.abs().clamp_min(1.0)
+    assert float(rel.max()) < 1e-3
+
+
+def test_batched_equals_one_scene_at_a_time():
+    cfg = PlannerConfig(name="probing", iterations=15)
+    s = random_scene(4, num_agents=3, num_modes=3, horizon=25, num_particles=30, dtype=torch.float64, seed=8)
+    planner = Planner(dataclasses.replace(cfg, backend="native"))
+    r = planner.plan(s.ego, s.reference, s.prediction, s.belief, s.agents)
+    for b in range(4):
+        p = s.prediction
+        one = planner.plan(EgoState(s.ego.state[b:b + 1]), s.reference[b:b + 1],
+                           GaussianMixture(p.means[b:b + 1], p.covs[b:b + 1], p.probs[b:b + 1], p.mask[b:b + 1]),
+                           s.belief.take(torch.tensor([b])) if hasattr(s.belief, "take") else
+                           type(s.belief)(s.belief.particles[b:b + 1], s.belief.log_weights[b:b + 1]),
+                           type(s.agents)(s.agents.speed[b:b + 1], s.agents.path[b:b + 1]))
+        assert torch.allclose(one.controls[0], r.controls[b], rtol=0, atol=1e-12)
+
+
+def test_a_row_with_nan_falls_back_as_with_the_autograd_solve():
+    cfg = PlannerConfig(name="no_probing", iterations=10)
+    s = random_scene(3, num_agents=2, num_modes=2, horizon=25, num_particles=20, dtype=torch.float64, seed=5)
+    ref = s.reference.clone()
+    ref[1, 5:, 0] = math.nan  # one scene's reference turns NaN: its rows never score finite
+    a, b = _plan_both(cfg, (s.ego, ref, s.prediction), validate=False)
+    assert bool(a.diagnostics.fell_back[1]) and not bool(a.diagnostics.fell_back[[0, 2]].any())
+    assert torch.equal(a.diagnostics.fell_back, b.diagnostics.fell_back)
+    assert torch.isfinite(a.controls).all()
+    assert torch.allclose(a.controls, b.controls, rtol=0, atol=1e-9)
+
+
+def test_what_keeps_the_torch_solve():
+    assert not native_solve_applies(PlannerConfig(name="cc_mpc"), "cpu")
+    assert not native_solve_applies(PlannerConfig(name="probing", backend="torch"), "cpu")
+    assert not native_solve_applies(PlannerConfig(name="probing", compile=True), "cpu")
+    assert not native_solve_applies(from_dict(PlannerConfig, {"objective": {"info": {"variant": "expected"}}}), "cpu")
+    assert not native_solve_applies(PlannerConfig(name="probing"), "meta")

@@ -1,0 +1,268 @@
+// One row's share of the objective's costliest terms, shared by the per-term
+// operators (footprint.cpp, objective.cpp) and the whole Adam solve (solve.cpp).
+// Each function reads one row's data through pointers already offset to it and
+// accumulates that row's gradient; the torch kernels of torchprobe/fused.py define
+// the same values and stay the reference (tests/test_native.py).
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <vector>
+
+namespace torchprobe_native {
+
+template <typename scalar_t>
+inline scalar_t softplus(scalar_t z) {  // torch.nn.functional.softplus (beta 1, threshold 20)
+  return z > scalar_t(20) ? z : std::log1p(std::exp(z));
+}
+
+template <typename scalar_t>
+struct FootBarrier {
+  // (c0 / g - 1)^2 on (0.1 c0, c0), its quadratic continuation below 0.1 c0, 0 from c0 on
+  scalar_t c0, g0, f0, f1, f2;
+  explicit FootBarrier(double clearance = 1.0) {
+    c0 = static_cast<scalar_t>(clearance);
+    g0 = static_cast<scalar_t>(0.1 * clearance);
+    const double q0 = clearance / (0.1 * clearance) - 1.0, gg = 0.1 * clearance;
+    f0 = static_cast<scalar_t>(q0 * q0);
+    f1 = static_cast<scalar_t>(-2.0 * q0 * clearance / (gg * gg));
+    f2 = static_cast<scalar_t>(2.0 * clearance * clearance / (gg * gg * gg * gg) + 4.0 * q0 * clearance / (gg * gg * gg));
+  }
+  inline void operator()(scalar_t g, scalar_t& val, scalar_t& slope) const {
+    if (g >= c0) { val = 0; slope = 0; return; }
+    if (g < g0) {
+      const scalar_t b = g0 - g;
+      val = f0 - f1 * b + scalar_t(0.5) * f2 * b * b;
+      slope = f1 - f2 * b;
+      return;
+    }
+    const scalar_t q = c0 / g - scalar_t(1);
+    val = q * q;
+    slope = scalar_t(-2) * q * c0 / (g * g);
+  }
+};
+
+// The footprint term's constants (torchprobe.fused.FootprintBarrier's consts, in order).
+template <typename scalar_t>
+struct FootConsts {
+  scalar_t two_r, lat_lim, length, brake, lead_brake, dt, follower_cos;
+  FootBarrier<scalar_t> barrier;
+  int64_t first_free;
+  FootConsts() : FootConsts(std::vector<double>(8, 1.0), 0) {}
+  FootConsts(const std::vector<double>& c, int64_t first_free_step)
+      : two_r(c[0]), lat_lim(c[2]), length(c[3]), brake(c[4]), lead_brake(c[5]), dt(c[6]), follower_cos(c[7]),
+        barrier(c[1]), first_free(first_free_step) {}
+};
+
+// Footprint cost of one plan eb (T, 4) against one scene's modes: middle / tangent are
+// the x planes at the scene's (N, K, T) block, their y planes `plane` further on;
+// screen2, extra (N, K, T), guarded (N, K), at / velocity (N, K, S, 2) at that scene.
+// Adds the gradient to gb (T, 4) and returns the cost.
+template <typename scalar_t>
+scalar_t footprint_row(const scalar_t* eb, const scalar_t* middle, const scalar_t* tangent, int64_t plane,
+                       const scalar_t* screen2, const scalar_t* extra, const scalar_t* guarded, const scalar_t* at,
+                       const scalar_t* velocity, const scalar_t* offsets, const std::vector<int64_t>& steps,
+                       int64_t N, int64_t K, int64_t T, int64_t C, const FootConsts<scalar_t>& k, scalar_t* gb) {
+  const int64_t S = static_cast<int64_t>(steps.size());
+  scalar_t acc = 0;
+  for (int64_t nk = 0; nk < N * K; ++nk) {
+    const scalar_t w0 = guarded[nk];
+    for (int64_t t = 0; t < T; ++t) {
+      const int64_t e = nk * T + t;
+      const scalar_t x = eb[t * 4], y = eb[t * 4 + 1], th = eb[t * 4 + 2];
+      const scalar_t dx = x - middle[e], dy = y - middle[plane + e];
+      if (!(dx * dx + dy * dy < screen2[e])) continue;  // too far apart to cost anything, or not guarded
+      const scalar_t c = std::cos(th), s = std::sin(th);
+      const scalar_t tx = tangent[e], ty = tangent[plane + e];
+      // the closest pair of cover circles binds (first minimum, as torch's min)
+      scalar_t best = std::numeric_limits<scalar_t>::infinity(), bx = 0, by = 0, bo = 0;
+      for (int64_t i = 0; i < C; ++i) {
+        const scalar_t ex = dx + offsets[i] * c, ey = dy + offsets[i] * s;
+        for (int64_t j = 0; j < C; ++j) {
+          const scalar_t ddx = ex - offsets[j] * tx, ddy = ey - offsets[j] * ty;
+          const scalar_t d2 = ddx * ddx + ddy * ddy;
+          if (d2 < best) { best = d2; bx = ddx; by = ddy; bo = offsets[i]; }
+        }
+      }
+      const scalar_t dist = std::sqrt(std::max(best, scalar_t(1e-12)));
+      scalar_t f, fp;
+      k.barrier(dist - k.two_r - extra[e], f, fp);
+      // a follower past its response time is not guarded (safety/layer.py follower_entries)
+      const bool is_free = (dx * c + dy * s) > 0 && (tx * c + ty * s) > k.follower_cos && t >= k.first_free;
+      const scalar_t w = is_free ? scalar_t(0) : w0;
+      acc += f * w;
+      const scalar_t scale = fp * w / dist, sx = scale * bx, sy = scale * by;
+      gb[t * 4] += sx;
+      gb[t * 4 + 1] += sy;
+      gb[t * 4 + 2] += bo * (sy * c - sx * s);
+    }
+  }
+  // RSS margins at the steps: bumper gap along the ego's heading minus the stopping distances
+  for (int64_t si = 0; si < S; ++si) {
+    const int64_t t = ((steps[si] % T) + T) % T;
+    const scalar_t x = eb[t * 4], y = eb[t * 4 + 1], th = eb[t * 4 + 2], v = eb[t * 4 + 3];
+    const scalar_t c = std::cos(th), s = std::sin(th);
+    const scalar_t v_e = std::max(v, scalar_t(0));
+    scalar_t g_x = 0, g_y = 0, g_th = 0, g_v = 0;
+    for (int64_t nk = 0; nk < N * K; ++nk) {
+      if (!(guarded[nk] > 0)) continue;
+      const int64_t q = (nk * S + si) * 2;
+      const scalar_t ddx = at[q] - x, ddy = at[q + 1] - y;
+      const scalar_t lon = c * ddx + s * ddy, lat = -s * ddx + c * ddy;
+      if (!(lon > 0 && std::abs(lat) < k.lat_lim)) continue;
+      const scalar_t vx = velocity[q], vy = velocity[q + 1];
+      const scalar_t vf_raw = c * vx + s * vy, v_f = std::max(vf_raw, scalar_t(0));
+      const scalar_t dmin_raw =
+          v_e * v_e / (scalar_t(2) * k.brake) + k.dt * v_e - v_f * v_f / (scalar_t(2) * k.lead_brake);
+      scalar_t fh, fph;
+      k.barrier(lon - k.length - std::max(dmin_raw, scalar_t(0)), fh, fph);
+      acc += fh;
+      const scalar_t on = dmin_raw > 0 ? scalar_t(1) : scalar_t(0);
+      const scalar_t dvf_dth = vf_raw > 0 ? (-s * vx + c * vy) : scalar_t(0);
+      g_x -= fph * c;
+      g_y -= fph * s;
+      g_th += fph * (lat + on * v_f / k.lead_brake * dvf_dth);
+      if (v > 0) g_v -= fph * on * (v_e / k.brake + k.dt);
+    }
+    gb[t * 4] += g_x;
+    gb[t * 4 + 1] += g_y;
+    gb[t * 4 + 2] += g_th;
+    gb[t * 4 + 3] += g_v;
+  }
+  return acc;
+}
+
+// Soft barrier of one plan's positions ego (T, 2) against one scene's modes: means
+// (N, K, T, 2), prec (N, K, T, 4), bures2 (N, K, T), probs (N, K), mask (N); risk_pos
+// (T, 2) or null (the risk on the plan). Writes risk (N, K, T), adds the cost's
+// gradient with respect to ego to grad (T, 2) with `stride` between steps, returns the cost.
+template <typename scalar_t>
+scalar_t soft_barrier_row(const scalar_t* ego, int64_t ego_stride, const scalar_t* risk_pos, const scalar_t* means,
+                          const scalar_t* prec, const scalar_t* bures2, const scalar_t* probs, const bool* mask,
+                          int64_t N, int64_t K, int64_t T, scalar_t alpha, scalar_t L, scalar_t beta, scalar_t* risk,
+                          scalar_t* grad, int64_t grad_stride) {
+  const bool on_plan = risk_pos == nullptr;
+  scalar_t acc = 0;
+  for (int64_t n = 0; n < N; ++n) {
+    const bool live = mask[n];
+    for (int64_t k = 0; k < K; ++k) {
+      const int64_t nk = n * K + k;
+      const scalar_t p = probs[nk];
+      for (int64_t t = 0; t < T; ++t) {
+        const int64_t e = nk * T + t;
+        const scalar_t mx = means[e * 2], my = means[e * 2 + 1];
+        const scalar_t dx = ego[t * ego_stride] - mx, dy = ego[t * ego_stride + 1] - my;
+        const scalar_t* P = prec + e * 4;
+        const scalar_t pxx = P[0], pxy = scalar_t(0.5) * (P[1] + P[2]), pyy = P[3];
+        const scalar_t Pdx = pxx * dx + pxy * dy, Pdy = pxy * dx + pyy * dy;
+        const scalar_t m = std::sqrt(std::max(dx * Pdx + dy * Pdy, scalar_t(0)));
+        scalar_t rx = dx, ry = dy;
+        if (!on_plan) {
+          rx = risk_pos[t * 2] - mx;
+          ry = risk_pos[t * 2 + 1] - my;
+        }
+        const scalar_t W = std::sqrt(std::max(rx * rx + ry * ry + bures2[e], scalar_t(0)));
+        const scalar_t ex = std::exp(-alpha * W);
+        const scalar_t r = p * (scalar_t(1) + ex);
+        risk[e] = r;
+        if (!live) continue;
+        const scalar_t q = m - L * r;
+        acc += softplus(-beta * q);
+        // d softplus(-beta q) / dq = -beta sigmoid(-beta q); d|d|_P/dp = P d / |d|_P (0 at the kink)
+        const scalar_t s = -beta / (scalar_t(1) + std::exp(beta * q));
+        const scalar_t inv_m = m > 0 ? scalar_t(1) / m : scalar_t(0);
+        scalar_t gx = Pdx * inv_m, gy = Pdy * inv_m;
+        if (on_plan) {  // q = m - L r, dr/dp = -alpha p e d / W
+          const scalar_t kk = L * alpha * p * ex * (W > 0 ? scalar_t(1) / W : scalar_t(0));
+          gx += kk * dx;
+          gy += kk * dy;
+        }
+        grad[t * grad_stride] += s * gx;
+        grad[t * grad_stride + 1] += s * gy;
+      }
+    }
+  }
+  return acc;
+}
+
+// KL(b || b'_k) of one agent's K modes for logits l_km = s_km + c_m d_k (ParticleKL):
+// dist (K), s (K, M), c (M), lw (M) normalised log-weights and w (M) their exp, S (K),
+// Cbar. Writes kl (K), the softmax pi (K, M) and the posterior weights q (K, M) that
+// the backward reads; ell (K) is scratch. q_km = w_m pi_km / Z_k is formed directly,
+// and in the log domain only for a mode whose Z_k would underflow.
+template <typename scalar_t>
+void kl_agent(const scalar_t* dist, const scalar_t* s, const scalar_t* c, const scalar_t* lw, const scalar_t* w,
+              const scalar_t* S, scalar_t Cbar, int64_t K, int64_t M, scalar_t* kl, scalar_t* pi, scalar_t* q,
+              scalar_t* ell) {
+  scalar_t wL = 0;  // sum_m w_m L_m
+  for (int64_t m = 0; m < M; ++m) {
+    scalar_t top = -std::numeric_limits<scalar_t>::infinity();
+    for (int64_t k = 0; k < K; ++k) {
+      ell[k] = s[k * M + m] + c[m] * dist[k];
+      top = std::max(top, ell[k]);
+    }
+    scalar_t sum = 0;
+    for (int64_t k = 0; k < K; ++k) {
+      const scalar_t x = std::exp(ell[k] - top);
+      pi[k * M + m] = x;
+      sum += x;
+    }
+    const scalar_t inv = scalar_t(1) / sum, Lm = top + std::log(sum);
+    for (int64_t k = 0; k < K; ++k) {
+      pi[k * M + m] *= inv;
+      q[k * M + m] = ell[k] - Lm;  // log pi, for a mode that needs the log domain below
+    }
+    wL += w[m] * Lm;
+  }
+  const scalar_t tiny = std::numeric_limits<scalar_t>::min() * scalar_t(1e8);
+  for (int64_t k = 0; k < K; ++k) {
+    scalar_t* qk = q + k * M;
+    const scalar_t* pk = pi + k * M;
+    scalar_t z = 0;
+    for (int64_t m = 0; m < M; ++m) z += w[m] * pk[m];
+    scalar_t log_z;
+    if (z > tiny) {
+      const scalar_t inv = scalar_t(1) / z;
+      for (int64_t m = 0; m < M; ++m) qk[m] = w[m] * pk[m] * inv;
+      log_z = std::log(z);
+    } else {  // log-sum-exp of log pi + lw
+      scalar_t top = -std::numeric_limits<scalar_t>::infinity();
+      for (int64_t m = 0; m < M; ++m) {
+        qk[m] += lw[m];
+        top = std::max(top, qk[m]);
+      }
+      scalar_t zz = 0;
+      for (int64_t m = 0; m < M; ++m) {
+        qk[m] = std::exp(qk[m] - top);
+        zz += qk[m];
+      }
+      for (int64_t m = 0; m < M; ++m) qk[m] /= zz;
+      log_z = top + std::log(zz);
+    }
+    kl[k] = log_z - (S[k] + Cbar * dist[k] - wL);
+  }
+}
+
+// The gradient of sum_k g_k KL_k with respect to dist (K), from kl_agent's pi and q
+// (ParticleKL.backward): g_j (sum_m q_jm c_m - Cbar) - sum_m c_m pi_jm (sum_k g_k q_km - w_m sum_k g_k).
+template <typename scalar_t>
+void kl_agent_backward(const scalar_t* g, const scalar_t* pi, const scalar_t* q, const scalar_t* c,
+                       const scalar_t* w, scalar_t Cbar, int64_t K, int64_t M, scalar_t* grad) {
+  scalar_t gsum = 0;
+  for (int64_t k = 0; k < K; ++k) {
+    gsum += g[k];
+    scalar_t a = 0;
+    for (int64_t m = 0; m < M; ++m) a += q[k * M + m] * c[m];
+    grad[k] = g[k] * (a - Cbar);
+  }
+  for (int64_t m = 0; m < M; ++m) {
+    scalar_t G = 0;
+    for (int64_t k = 0; k < K; ++k) G += g[k] * q[k * M + m];
+    const scalar_t inner = c[m] * (G - w[m] * gsum);
+    for (int64_t k = 0; k < K; ++k) grad[k] -= pi[k * M + m] * inner;
+  }
+}
+
+}  // namespace torchprobe_native

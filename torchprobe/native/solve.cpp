@@ -1,0 +1,453 @@
+// The planner's whole Adam solve in one call (torch.ops.torchprobe.adam_solve):
+// every iteration of every row (scene x candidate reference x guess), each row
+// with its own forward and hand-derived backward of the objective
+//   a1 utility + a2 soft barrier - a3 sum_i Info^i + w footprint,
+// the rollout's adjoint, the Adam step on z (u = c + h tanh z), and the stall test
+// and best iterate of Planner._solve. Rows run in parallel (at::parallel_for); a
+// scene's rows read its predictions and belief once, from scene-level tensors.
+// The autograd path (torchprobe/planner/adam.py, the terms in torchprobe/costs)
+// is the reference: tests/test_native_solve.py compares the two.
+// Not covered: CC-MPC's chance constraints and the "expected" information variant;
+// the planner keeps the torch solve for those.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include "rows.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <vector>
+
+namespace {
+
+using torchprobe_native::FootConsts;
+
+constexpr double kBeta1 = 0.9, kBeta2 = 0.999, kEps = 1e-8;  // adam.py's _BETA1, _BETA2, _EPS
+
+template <typename scalar_t>
+struct Problem {
+  // sizes
+  int64_t R, S, per, N, K, T, M, C, iterations, patience;
+  // rows
+  const scalar_t *state0, *z0, *u0, *reference;
+  scalar_t centre[2], half[2], q[4], r[2];
+  bool reference_frame, risk_on_reference, per_mode;
+  // scene level
+  const scalar_t *means, *prec, *bures2, *probs;
+  const bool* mask;
+  const scalar_t *logits, *phi, *log_weights, *weights, *Ssum, *Cbar;  // null without the information term
+  const scalar_t *middle, *tangent, *screen2, *extra, *guarded, *at, *velocity, *offsets;  // null without footprint
+  std::vector<int64_t> steps;
+  int64_t plane;
+  FootConsts<scalar_t> foot;
+  // constants
+  scalar_t dt, a1, a2, a3, risk_alpha, L, beta, d_max, tau, lr, tol, w_foot;
+};
+
+// Per-thread scratch for one row's evaluation.
+template <typename scalar_t>
+struct Work {
+  std::vector<scalar_t> u, x, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, ell, gk, gd, lam;
+  std::vector<char> clamp;
+  Work(const Problem<scalar_t>& p)
+      : u(p.T * 2), x((p.T + 1) * 4), G(p.T * 4), Gu(p.T * 2), gpos(p.T * 2), gfoot(p.T * 4),
+        risk(p.N * p.K * p.T), riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M), qq(p.K * p.M), ell(p.K),
+        gk(p.K), gd(p.K), lam(4), clamp(p.T) {}
+};
+
+// f(z) of row `row` and its gradient with respect to z (T, 2) into gz; returns f.
+template <typename scalar_t>
+scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, scalar_t* gz, Work<scalar_t>& w) {
+  const int64_t T = p.T, N = p.N, K = p.K, M = p.M, s = row / p.per;
+  const scalar_t dt = p.dt;
+  for (int64_t t = 0; t < T; ++t)
+    for (int j = 0; j < 2; ++j) w.u[t * 2 + j] = p.centre[j] + p.half[j] * std::tanh(z[t * 2 + j]);
+  // rollout (dynamics.py): explicit Euler, the speed held at >= 0 step by step
+  scalar_t* x = w.x.data();
+  for (int j = 0; j < 4; ++j) x[j] = p.state0[row * 4 + j];
+  for (int64_t t = 0; t < T; ++t) {
+    const scalar_t* a = x + t * 4;
+    scalar_t* b = x + (t + 1) * 4;
+    b[0] = a[0] + dt * a[3] * std::cos(a[2]);
+    b[1] = a[1] + dt * a[3] * std::sin(a[2]);
+    b[2] = a[2] + dt * w.u[t * 2 + 1];
+    const scalar_t nv = a[3] + dt * w.u[t * 2];
+    w.clamp[t] = nv < 0;
+    b[3] = nv < 0 ? scalar_t(0) : nv;
+  }
+  std::fill(w.G.begin(), w.G.end(), scalar_t(0));
+  std::fill(w.Gu.begin(), w.Gu.end(), scalar_t(0));
+  const scalar_t* ref = p.reference + row * (T + 1) * 4;
+  scalar_t f = 0;
+  if (p.a1 != 0) {  // utility (tracking.py)
+    scalar_t acc = 0;
+    for (int64_t t = 1; t <= T; ++t) {
+      const scalar_t* st = x + t * 4;
+      const scalar_t* rt = ref + t * 4;
+      const scalar_t ex = st[0] - rt[0], ey = st[1] - rt[1];
+      scalar_t e0 = ex, e1 = ey, c = 1, sn = 0;
+      if (p.reference_frame) {
+        c = std::cos(rt[2]);
+        sn = std::sin(rt[2]);
+        e0 = c * ex + sn * ey;
+        e1 = -sn * ex + c * ey;
+      }
+      const scalar_t dth = st[2] - rt[2], eth = std::atan2(std::sin(dth), std::cos(dth)), ev = st[3] - rt[3];
+      acc += e0 * e0 * p.q[0] + e1 * e1 * p.q[1] + eth * eth * p.q[2] + ev * ev * p.q[3];
+      scalar_t* g = w.G.data() + (t - 1) * 4;
+      const scalar_t g0 = 2 * p.q[0] * e0, g1 = 2 * p.q[1] * e1;
+      g[0] += p.a1 * (p.reference_frame ? g0 * c - g1 * sn : g0);
+      g[1] += p.a1 * (p.reference_frame ? g0 * sn + g1 * c : g1);
+      g[2] += p.a1 * 2 * p.q[2] * eth;
+      g[3] += p.a1 * 2 * p.q[3] * ev;
+    }
+    for (int64_t t = 0; t < T; ++t) {
+      const scalar_t a = w.u[t * 2], om = w.u[t * 2 + 1];
+      acc += a * a * p.r[0] + om * om * p.r[1];
+      w.Gu[t * 2] += p.a1 * 2 * p.r[0] * a;
+      w.Gu[t * 2 + 1] += p.a1 * 2 * p.r[1] * om;
+    }
+    f += p.a1 * acc;
+  }
+  const int64_t NKT = N * K * T;
+  if (p.a2 != 0 || p.a3 != 0) {  // the soft barrier, and the risk the information term's cutoff reads
+    const scalar_t* rp = nullptr;
+    if (p.risk_on_reference) {
+      for (int64_t t = 0; t < T; ++t) {
+        w.riskpos[t * 2] = ref[(t + 1) * 4];
+        w.riskpos[t * 2 + 1] = ref[(t + 1) * 4 + 1];
+      }
+      rp = w.riskpos.data();
+    }
+    std::fill(w.gpos.begin(), w.gpos.end(), scalar_t(0));
+    const scalar_t cost = torchprobe_native::soft_barrier_row<scalar_t>(
+        x + 4, 4, rp, p.means + s * NKT * 2, p.prec + s * NKT * 4, p.bures2 + s * NKT, p.probs + s * N * K,
+        p.mask + s * N, N, K, T, p.risk_alpha, p.L, p.beta, w.risk.data(), w.gpos.data(), 2);
+    if (p.a2 != 0) {
+      f += p.a2 * cost;
+      for (int64_t t = 0; t < T; ++t) {
+        w.G[t * 4] += p.a2 * w.gpos[t * 2];
+        w.G[t * 4 + 1] += p.a2 * w.gpos[t * 2 + 1];
+      }
+    }
+  }
+  if (p.a3 != 0 && p.logits != nullptr) {  // -a3 sum_i Info^i (costs/information.py, variant "kl")
+    for (int64_t n = 0; n < N; ++n) {
+      if (!p.mask[s * N + n]) continue;
+      const int64_t sn = s * N + n;
+      bool any = false;
+      for (int64_t k = 0; k < K; ++k) {  // risk cutoff (information.risk_cutoff_mask), and p_k > 0
+        const scalar_t pk = p.probs[sn * K + k];
+        scalar_t peak = -std::numeric_limits<scalar_t>::infinity();
+        for (int64_t t = 0; t < T; ++t) peak = std::max(peak, w.risk[(n * K + k) * T + t]);
+        if (p.per_mode) peak = peak / std::max(pk, scalar_t(1e-12));
+        const bool allowed = peak <= p.tau && pk > 0;
+        w.gk[k] = allowed ? -p.a3 / scalar_t(K) : scalar_t(0);
+        any = any || allowed;
+      }
+      if (!any) continue;  // every mode cut off: Info^i = 0, whatever the KL
+      const scalar_t* mu = p.means + sn * K * T * 2;
+      for (int64_t k = 0; k < K; ++k) {  // behaviour.distance_feature
+        scalar_t acc = 0;
+        for (int64_t t = 0; t < T; ++t) {
+          const scalar_t dx = mu[(k * T + t) * 2] - x[(t + 1) * 4], dy = mu[(k * T + t) * 2 + 1] - x[(t + 1) * 4 + 1];
+          acc += p.d_max * std::tanh(std::sqrt(dx * dx + dy * dy + scalar_t(1e-12)) / p.d_max);
+        }
+        w.dist[k] = acc;
+      }
+      torchprobe_native::kl_agent<scalar_t>(w.dist.data(), p.logits + sn * K * M, p.phi + sn * M,
+                                            p.log_weights + sn * M, p.weights + sn * M, p.Ssum + sn * K, p.Cbar[sn], K,
+                                            M, w.kl.data(), w.pi.data(), w.qq.data(), w.ell.data());
+      for (int64_t k = 0; k < K; ++k) f += w.gk[k] * w.kl[k];
+      torchprobe_native::kl_agent_backward<scalar_t>(w.gk.data(), w.pi.data(), w.qq.data(), p.phi + sn * M,
+                                                     p.weights + sn * M, p.Cbar[sn], K, M, w.gd.data());
+      for (int64_t k = 0; k < K; ++k) {  // d dist_k / d ego_t = sech^2(d / d_max) (ego - mu) / d
+        if (w.gd[k] == 0) continue;
+        for (int64_t t = 0; t < T; ++t) {
+          const scalar_t dx = x[(t + 1) * 4] - mu[(k * T + t) * 2], dy = x[(t + 1) * 4 + 1] - mu[(k * T + t) * 2 + 1];
+          const scalar_t d = std::sqrt(dx * dx + dy * dy + scalar_t(1e-12)), th = std::tanh(d / p.d_max);
+          const scalar_t c = w.gd[k] * (scalar_t(1) - th * th) / d;
+          w.G[t * 4] += c * dx;
+          w.G[t * 4 + 1] += c * dy;
+        }
+      }
+    }
+  }
+  if (p.middle != nullptr) {  // the safety layer's footprint term (costs/footprint.py)
+    std::fill(w.gfoot.begin(), w.gfoot.end(), scalar_t(0));
+    const int64_t St = static_cast<int64_t>(p.steps.size());
+    const FootConsts<scalar_t>& k = p.foot;
+    const scalar_t cost = torchprobe_native::footprint_row<scalar_t>(
+        x + 4, p.middle + s * NKT, p.tangent + s * NKT, p.plane, p.screen2 + s * NKT, p.extra + s * NKT,
+        p.guarded + s * N * K, St ? p.at + s * N * K * St * 2 : nullptr,
+        St ? p.velocity + s * N * K * St * 2 : nullptr, p.offsets, p.steps, N, K, T, p.C, k, w.gfoot.data());
+    f += p.w_foot * cost;
+    for (int64_t i = 0; i < T * 4; ++i) w.G[i] += p.w_foot * w.gfoot[i];
+  }
+  // the rollout's adjoint: lam = dF/d state_t, from t = T down to 1; the controls' gradient on the way
+  scalar_t lx = 0, ly = 0, lth = 0, lv = 0;
+  for (int64_t t = T - 1; t >= 0; --t) {
+    // lam holds dF/d state_{t+1}; add state_{t+1}'s own gradient
+    lx += w.G[t * 4];
+    ly += w.G[t * 4 + 1];
+    lth += w.G[t * 4 + 2];
+    lv += w.G[t * 4 + 3];
+    const scalar_t* a = x + t * 4;
+    const scalar_t ga = w.clamp[t] ? scalar_t(0) : dt * lv, gw = dt * lth;
+    const scalar_t c = std::cos(a[2]), sn = std::sin(a[2]);
+    // dF/d state_t through state_{t+1} = step(state_t, u_t)
+    const scalar_t nth = lth + lx * (-dt * a[3] * sn) + ly * (dt * a[3] * c);
+    const scalar_t nv = (w.clamp[t] ? scalar_t(0) : lv) + lx * dt * c + ly * dt * sn;
+    lth = nth;
+    lv = nv;
+    const scalar_t tz0 = std::tanh(z[t * 2]), tz1 = std::tanh(z[t * 2 + 1]);
+    gz[t * 2] = (ga + w.Gu[t * 2]) * p.half[0] * (scalar_t(1) - tz0 * tz0);
+    gz[t * 2 + 1] = (gw + w.Gu[t * 2 + 1]) * p.half[1] * (scalar_t(1) - tz1 * tz1);
+  }
+  return f;
+}
+
+template <typename scalar_t>
+void solve_rows(const Problem<scalar_t>& p, scalar_t* best_u, scalar_t* best_f, int64_t* iters, bool* converged,
+                scalar_t* history) {
+  const int64_t T = p.T, I = p.iterations, n = T * 2;
+  at::parallel_for(0, p.R, 1, [&](int64_t r0, int64_t r1) {
+    Work<scalar_t> w(p);
+    std::vector<scalar_t> z(n), m(n), v(n), g(n);
+    for (int64_t row = r0; row < r1; ++row) {
+      std::copy(p.z0 + row * n, p.z0 + (row + 1) * n, z.begin());
+      std::fill(m.begin(), m.end(), scalar_t(0));
+      std::fill(v.begin(), v.end(), scalar_t(0));
+      scalar_t* bu = best_u + row * n;
+      std::copy(p.u0 + row * n, p.u0 + (row + 1) * n, bu);
+      scalar_t best = std::numeric_limits<scalar_t>::infinity(), prev = best;
+      int64_t stall = 0, count = 0;
+      bool active = true, finite = true;
+      for (int64_t it = 0; it < I; ++it) {
+        if (active) {
+          const scalar_t f = evaluate(p, row, z.data(), g.data(), w);
+          finite = std::isfinite(f);
+          for (int64_t i = 0; i < n && finite; ++i) finite = std::isfinite(g[i]);
+          if (finite && f < best) {
+            best = f;
+            for (int64_t i = 0; i < n; ++i) bu[i] = w.u[i];
+          }
+          const scalar_t rel = (prev - f) / std::max(std::abs(prev), scalar_t(1));
+          stall = std::abs(rel) < p.tol ? stall + 1 : 0;  // NaN (the first iteration) is no stall
+          prev = f;
+          ++count;
+          active = stall < p.patience && finite;
+          if (active) {  // Adam with bias correction (adam.py _adam_update)
+            const scalar_t step = static_cast<scalar_t>(it + 1);
+            const scalar_t c1 = scalar_t(1) - std::pow(scalar_t(kBeta1), step);
+            const scalar_t c2 = scalar_t(1) - std::pow(scalar_t(kBeta2), step);
+            for (int64_t i = 0; i < n; ++i) {
+              m[i] = scalar_t(kBeta1) * m[i] + scalar_t(1 - kBeta1) * g[i];
+              v[i] = scalar_t(kBeta2) * v[i] + scalar_t(1 - kBeta2) * g[i] * g[i];
+              z[i] -= p.lr * (m[i] / c1) / (std::sqrt(v[i] / c2) + scalar_t(kEps));
+            }
+          }
+        }
+        history[it * p.R + row] = best;
+      }
+      // the last update was never scored; nor, where its gradient was not finite, the last iterate
+      if (active || !finite) {
+        const scalar_t f = evaluate(p, row, z.data(), g.data(), w);
+        if (std::isfinite(f) && f < best) {
+          best = f;
+          for (int64_t i = 0; i < n; ++i) bu[i] = w.u[i];
+        }
+      }
+      best_f[row] = best;
+      iters[row] = count;
+      converged[row] = stall >= p.patience;
+    }
+  });
+}
+
+// The operators' inputs, checked and converted to one dtype, contiguous.
+struct Inputs {
+  at::Tensor st, z, u, ref, mu, P, b2, pr, msk, lg, ph, lw, wts, Sk, Cb, md, tg, sc, ex, gd, off, a, v;
+  int64_t R = 0, S = 0, per = 1, N = 0, K = 0, T = 0, M = 0, C = 0, first_free = 0;
+  std::vector<int64_t> steps, ints;
+  std::vector<double> fc, consts;
+  bool info = false, foot = false;
+};
+
+Inputs prepare(const at::Tensor& state0, const at::Tensor& z0, const at::Tensor& u0, const at::Tensor& reference,
+               int64_t per, const at::Tensor& means, const at::Tensor& prec, const at::Tensor& bures2,
+               const at::Tensor& probs, const at::Tensor& mask, const c10::optional<at::Tensor>& logits,
+               const c10::optional<at::Tensor>& phi, const c10::optional<at::Tensor>& log_weights,
+               const c10::optional<at::Tensor>& Ssum, const c10::optional<at::Tensor>& Cbar,
+               const c10::optional<at::Tensor>& middle, const c10::optional<at::Tensor>& tangent,
+               const c10::optional<at::Tensor>& screen2, const c10::optional<at::Tensor>& extra,
+               const c10::optional<at::Tensor>& guarded, const c10::optional<at::Tensor>& at_,
+               const c10::optional<at::Tensor>& velocity, const c10::optional<at::Tensor>& offsets,
+               at::IntArrayRef steps, at::ArrayRef<double> foot_consts, int64_t first_free,
+               at::ArrayRef<double> consts, at::IntArrayRef ints) {
+  Inputs in;
+  TORCH_CHECK(state0.device().is_cpu(), "adam_solve: the native solve runs on the CPU, got ", state0.device());
+  TORCH_CHECK(z0.dim() == 3 && z0.size(2) == 2, "adam_solve: z0 must be (R, T, 2), got ", z0.sizes());
+  const int64_t R = z0.size(0), T = z0.size(1);
+  TORCH_CHECK(per >= 1 && R % per == 0, "adam_solve: rows ", R, " are not a multiple of rows per scene ", per);
+  const int64_t S = R / per;
+  TORCH_CHECK(state0.sizes() == at::IntArrayRef({R, 4}) && u0.sizes() == z0.sizes() &&
+                  reference.sizes() == at::IntArrayRef({R, T + 1, 4}),
+              "adam_solve: state0 (R, 4), u0 (R, T, 2), reference (R, T+1, 4) expected");
+  TORCH_CHECK(means.dim() == 5 && means.size(0) == S && means.size(3) == T && means.size(4) == 2,
+              "adam_solve: means must be (S, N, K, T, 2), got ", means.sizes());
+  const int64_t N = means.size(1), K = means.size(2);
+  TORCH_CHECK(prec.numel() == S * N * K * T * 4 && bures2.numel() == S * N * K * T && probs.numel() == S * N * K &&
+                  mask.numel() == S * N,
+              "adam_solve: prec (S, N, K, T, 2, 2), bures2 (S, N, K, T), probs (S, N, K), mask (S, N) expected");
+  TORCH_CHECK(consts.size() == 22 && ints.size() == 5, "adam_solve: expected 22 constants and 5 integers");
+  const auto dt = z0.scalar_type();
+  auto c = [&](const at::Tensor& x) { return x.to(dt).contiguous(); };
+  auto oc = [&](const c10::optional<at::Tensor>& x) {
+    return x.has_value() && x->defined() ? c(*x) : at::Tensor();
+  };
+  in.R = R; in.S = S; in.per = per; in.N = N; in.K = K; in.T = T;
+  in.st = c(state0); in.z = c(z0); in.u = c(u0); in.ref = c(reference); in.mu = c(means); in.P = c(prec);
+  in.b2 = c(bures2); in.pr = c(probs);
+  in.msk = mask.to(at::kBool).contiguous();
+  in.lg = oc(logits); in.ph = oc(phi); in.lw = oc(log_weights); in.Sk = oc(Ssum); in.Cb = oc(Cbar);
+  in.info = in.lg.defined();
+  if (in.info) {
+    const int64_t M = in.lg.size(-1);
+    in.M = M;
+    TORCH_CHECK(in.lg.numel() == S * N * K * M && in.ph.numel() == S * N * M && in.lw.numel() == S * N * M &&
+                    in.Sk.numel() == S * N * K && in.Cb.numel() == S * N,
+                "adam_solve: logits (S, N, K, M), phi and log_weights (S, N, M), Ssum (S, N, K), Cbar (S, N) expected");
+    in.wts = in.lw.exp().contiguous();  // the particles' weights, once per solve
+  }
+  in.md = oc(middle); in.tg = oc(tangent); in.sc = oc(screen2); in.ex = oc(extra); in.gd = oc(guarded);
+  in.off = oc(offsets);
+  in.foot = in.md.defined();
+  in.steps.assign(steps.begin(), steps.end());
+  const int64_t St = static_cast<int64_t>(in.steps.size());
+  if (in.foot) {
+    TORCH_CHECK(in.md.numel() == 2 * S * N * K * T && in.tg.numel() == in.md.numel() &&
+                    in.sc.numel() == S * N * K * T && in.ex.numel() == in.sc.numel() && in.gd.numel() == S * N * K &&
+                    foot_consts.size() == 8 && in.off.defined(),
+                "adam_solve: middle, tangent (2, S, N, K, T), screen2, extra (S, N, K, T), guarded (S, N, K), offsets "
+                "and 8 footprint constants expected");
+    in.C = in.off.size(0);
+    if (St) {
+      in.a = c(at_->narrow(3, 0, St));
+      in.v = c(velocity->narrow(3, 0, St));
+    }
+  } else {
+    in.steps.clear();
+  }
+  in.fc.assign(foot_consts.begin(), foot_consts.end());
+  if (in.fc.size() < 8) in.fc.resize(8, 1.0);
+  in.first_free = first_free;
+  in.consts.assign(consts.begin(), consts.end());
+  in.ints.assign(ints.begin(), ints.end());
+  return in;
+}
+
+template <typename scalar_t>
+Problem<scalar_t> problem(const Inputs& in) {
+  Problem<scalar_t> p;
+  p.R = in.R; p.S = in.S; p.per = in.per; p.N = in.N; p.K = in.K; p.T = in.T; p.M = in.M; p.C = in.C;
+  p.iterations = in.ints[0]; p.patience = in.ints[1];
+  p.reference_frame = in.ints[2] != 0; p.risk_on_reference = in.ints[3] != 0; p.per_mode = in.ints[4] != 0;
+  auto ptr = [](const at::Tensor& t) { return t.defined() ? t.data_ptr<scalar_t>() : nullptr; };
+  p.state0 = ptr(in.st); p.z0 = ptr(in.z); p.u0 = ptr(in.u); p.reference = ptr(in.ref);
+  p.means = ptr(in.mu); p.prec = ptr(in.P); p.bures2 = ptr(in.b2); p.probs = ptr(in.pr);
+  p.mask = in.msk.data_ptr<bool>();
+  p.logits = ptr(in.lg); p.phi = ptr(in.ph); p.log_weights = ptr(in.lw); p.weights = ptr(in.wts);
+  p.Ssum = ptr(in.Sk); p.Cbar = ptr(in.Cb);
+  p.middle = ptr(in.md); p.tangent = ptr(in.tg); p.screen2 = ptr(in.sc); p.extra = ptr(in.ex);
+  p.guarded = ptr(in.gd); p.offsets = ptr(in.off); p.at = ptr(in.a); p.velocity = ptr(in.v);
+  p.steps = in.steps;
+  p.plane = in.S * in.N * in.K * in.T;
+  p.foot = FootConsts<scalar_t>(in.fc, in.first_free);
+  // consts: dt, a1, a2, a3, risk alpha, L, beta, d_max, tau, lr, tol, footprint weight, the controls'
+  // centres (2) and half-widths (2), Q's diagonal (4), R's (2)
+  const std::vector<double>& cs = in.consts;
+  p.dt = cs[0]; p.a1 = cs[1]; p.a2 = cs[2]; p.a3 = cs[3]; p.risk_alpha = cs[4]; p.L = cs[5]; p.beta = cs[6];
+  p.d_max = cs[7]; p.tau = cs[8]; p.lr = cs[9]; p.tol = cs[10]; p.w_foot = p.middle ? cs[11] : 0.0;
+  for (int j = 0; j < 2; ++j) {
+    p.centre[j] = cs[12 + j];
+    p.half[j] = cs[14 + j];
+    p.r[j] = cs[20 + j];
+  }
+  for (int j = 0; j < 4; ++j) p.q[j] = cs[16 + j];
+  return p;
+}
+
+#define TORCHPROBE_SOLVE_ARGS                                                                                       \
+  const at::Tensor &state0, const at::Tensor &z0, const at::Tensor &u0, const at::Tensor &reference, int64_t per, \
+      const at::Tensor &means, const at::Tensor &prec, const at::Tensor &bures2, const at::Tensor &probs,           \
+      const at::Tensor &mask, const c10::optional<at::Tensor> &logits, const c10::optional<at::Tensor> &phi,        \
+      const c10::optional<at::Tensor> &log_weights, const c10::optional<at::Tensor> &Ssum,                          \
+      const c10::optional<at::Tensor> &Cbar, const c10::optional<at::Tensor> &middle,                               \
+      const c10::optional<at::Tensor> &tangent, const c10::optional<at::Tensor> &screen2,                           \
+      const c10::optional<at::Tensor> &extra, const c10::optional<at::Tensor> &guarded,                             \
+      const c10::optional<at::Tensor> &at_, const c10::optional<at::Tensor> &velocity,                              \
+      const c10::optional<at::Tensor> &offsets, at::IntArrayRef steps, at::ArrayRef<double> foot_consts,            \
+      int64_t first_free, at::ArrayRef<double> consts, at::IntArrayRef ints
+#define TORCHPROBE_SOLVE_NAMES                                                                                 \
+  state0, z0, u0, reference, per, means, prec, bures2, probs, mask, logits, phi, log_weights, Ssum, Cbar, middle, \
+      tangent, screen2, extra, guarded, at_, velocity, offsets, steps, foot_consts, first_free, consts, ints
+
+std::vector<at::Tensor> adam_solve(TORCHPROBE_SOLVE_ARGS) {
+  const Inputs in = prepare(TORCHPROBE_SOLVE_NAMES);
+  const auto o = in.z.options();
+  auto best_u = at::empty({in.R, in.T, 2}, o);
+  auto best_f = at::empty({in.R}, o);
+  auto iters = at::empty({in.R}, o.dtype(at::kLong));
+  auto converged = at::empty({in.R}, o.dtype(at::kBool));
+  auto history = at::empty({in.ints[0], in.R}, o);
+  AT_DISPATCH_FLOATING_TYPES(in.z.scalar_type(), "adam_solve", [&] {
+    solve_rows<scalar_t>(problem<scalar_t>(in), best_u.data_ptr<scalar_t>(), best_f.data_ptr<scalar_t>(),
+                         iters.data_ptr<int64_t>(), converged.data_ptr<bool>(), history.data_ptr<scalar_t>());
+  });
+  return {best_u, best_f, iters, converged, history};
+}
+
+// The objective (R,) at z0 and its gradient with respect to z0 (R, T, 2), row by row: what
+// each Adam iteration of adam_solve evaluates (u0 and the Adam settings are not read).
+std::vector<at::Tensor> adam_objective(TORCHPROBE_SOLVE_ARGS) {
+  const Inputs in = prepare(TORCHPROBE_SOLVE_NAMES);
+  auto f = at::empty({in.R}, in.z.options());
+  auto grad = at::empty({in.R, in.T, 2}, in.z.options());
+  AT_DISPATCH_FLOATING_TYPES(in.z.scalar_type(), "adam_objective", [&] {
+    const Problem<scalar_t> p = problem<scalar_t>(in);
+    scalar_t* fp = f.data_ptr<scalar_t>();
+    scalar_t* gp = grad.data_ptr<scalar_t>();
+    at::parallel_for(0, p.R, 1, [&](int64_t r0, int64_t r1) {
+      Work<scalar_t> w(p);
+      for (int64_t row = r0; row < r1; ++row) fp[row] = evaluate(p, row, p.z0 + row * p.T * 2, gp + row * p.T * 2, w);
+    });
+  });
+  return {f, grad};
+}
+
+}  // namespace
+
+// torch.ops.torchprobe.adam_solve: best controls (R, T, 2), best objective (R,), iterations (R,),
+// converged (R,), history (iterations, R). Registered for the CPU only; a CUDA kernel would
+// register under the same schema.
+TORCH_LIBRARY_FRAGMENT(torchprobe, m) {
+  m.def("adam_solve(Tensor state0, Tensor z0, Tensor u0, Tensor reference, int per, Tensor means, Tensor prec, "
+        "Tensor bures2, Tensor probs, Tensor mask, Tensor? logits, Tensor? phi, Tensor? log_weights, Tensor? Ssum, "
+        "Tensor? Cbar, Tensor? middle, Tensor? tangent, Tensor? screen2, Tensor? extra, Tensor? guarded, "
+        "Tensor? at, Tensor? velocity, Tensor? offsets, int[] steps, float[] foot_consts, int first_free, "
+        "float[] consts, int[] ints) -> Tensor[]");
+  m.def("adam_objective(Tensor state0, Tensor z0, Tensor u0, Tensor reference, int per, Tensor means, Tensor prec, "
+        "Tensor bures2, Tensor probs, Tensor mask, Tensor? logits, Tensor? phi, Tensor? log_weights, Tensor? Ssum, "
+        "Tensor? Cbar, Tensor? middle, Tensor? tangent, Tensor? screen2, Tensor? extra, Tensor? guarded, "
+        "Tensor? at, Tensor? velocity, Tensor? offsets, int[] steps, float[] foot_consts, int first_free, "
+        "float[] consts, int[] ints) -> Tensor[]");
+}
+
+TORCH_LIBRARY_IMPL(torchprobe, CPU, m) {
+  m.impl("adam_solve", &adam_solve);
+  m.impl("adam_objective", &adam_objective);
+}
