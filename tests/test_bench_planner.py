@@ -82,6 +82,12 @@ def test_quick_benchmark_output(bench, capsys):
         assert _finite_positive(x["on_ms"]) and _finite_positive(x["off_ms"])
         assert x["ratio"] == pytest.approx(x["on_ms"] / x["off_ms"])
 
+    bk = r["backends"]
+    assert [x["B"] for x in bk["rows"]] == [1, 16] and bk["native_solve"] and "### Backends" in text
+    for x in bk["rows"]:
+        assert _finite_positive(x["native_ms"]) and _finite_positive(x["torch_ms"])
+        assert x["ratio"] == pytest.approx(x["native_ms"] / x["torch_ms"])
+
     names = [t["target"] for t in r["targets"]]
     assert len(names) == 4 + len(sf["rows"])
     assert r["targets"][0]["value"] == pytest.approx(lat["median_ms"])

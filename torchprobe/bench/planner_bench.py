@@ -279,39 +279,67 @@ def measure_latency(planner_name: str = "probing", repeats: int = 100, warmup: i
     }
 
 
-def measure_safety_cost(planner_name: str = "probing", repeats: int = 40, batch_sizes: Sequence[int] = (1, 64),
-                        seed: int = 0) -> dict:
-    """The safety layer's share of a replan: the same scenes planned with the layer
-    on and off, alternating call by call (so that load drifts hit both alike).
-
-    Returns per batch size the median plan time with and without the layer [ms] and
-    their ratio (on / off), and the median of the per-pair ratios.
-    """
-    from ..config import SafetyConfig
-    from ..planner import Planner
+def _alternating(first, second, batch_sizes: Sequence[int], repeats: int, seed: int) -> list[dict]:
+    """Median plan time of two planners on the same scenes, alternating call by call
+    (so that load drifts hit both alike): per batch size a_ms, b_ms, their ratio
+    (a / b) and the median of the per-pair ratios."""
     from ..synthetic import random_scene
 
-    on = Planner(_planner_config(planner_name))
-    off = Planner(_planner_config(planner_name, safety=SafetyConfig(enabled=False)))
     kw = dict(num_agents=LATENCY_AGENTS, num_modes=NUM_MODES, horizon=HORIZON, num_particles=LATENCY_PARTICLES)
     rows = []
     for B in batch_sizes:
         n = max(3, repeats if B == 1 else repeats // 8)
         scenes = [random_scene(B, seed=seed + i, **kw) for i in range(n + 2)]
         for sc in scenes[:2]:  # warm-up, excluded
-            _timed_plan(on, sc), _timed_plan(off, sc)
-        t_on, t_off = [], []
+            _timed_plan(first, sc), _timed_plan(second, sc)
+        t_a, t_b = [], []
         for i, sc in enumerate(scenes[2:]):
-            first, second = (on, off) if i % 2 == 0 else (off, on)
-            ta, _ = _timed_plan(first, sc)
-            tb, _ = _timed_plan(second, sc)
-            t_on.append(ta if first is on else tb)
-            t_off.append(tb if first is on else ta)
-        m_on, m_off = statistics.median(t_on), statistics.median(t_off)
-        rows.append({"B": B, "repeats": n, "on_ms": 1e3 * m_on, "off_ms": 1e3 * m_off, "ratio": m_on / m_off,
-                     "pair_ratio_median": statistics.median(a / b for a, b in zip(t_on, t_off))})
+            x, y = (first, second) if i % 2 == 0 else (second, first)
+            tx, _ = _timed_plan(x, sc)
+            ty, _ = _timed_plan(y, sc)
+            t_a.append(tx if x is first else ty)
+            t_b.append(ty if x is first else tx)
+        m_a, m_b = statistics.median(t_a), statistics.median(t_b)
+        rows.append({"B": B, "repeats": n, "a_ms": 1e3 * m_a, "b_ms": 1e3 * m_b, "ratio": m_a / m_b,
+                     "pair_ratio_median": statistics.median(a / b for a, b in zip(t_a, t_b))})
+    return rows
+
+
+def measure_safety_cost(planner_name: str = "probing", repeats: int = 40, batch_sizes: Sequence[int] = (1, 64),
+                        seed: int = 0) -> dict:
+    """The safety layer's share of a replan: the same scenes planned with the layer
+    on and off (:func:`_alternating`). Returns per batch size the median plan time
+    with and without the layer [ms] and their ratio (on / off)."""
+    from ..config import SafetyConfig
+    from ..planner import Planner
+
+    on = Planner(_planner_config(planner_name))
+    off = Planner(_planner_config(planner_name, safety=SafetyConfig(enabled=False)))
+    rows = [{"B": r["B"], "repeats": r["repeats"], "on_ms": r["a_ms"], "off_ms": r["b_ms"], "ratio": r["ratio"],
+             "pair_ratio_median": r["pair_ratio_median"]}
+            for r in _alternating(on, off, batch_sizes, repeats, seed)]
     return {"planner": planner_name, "N": LATENCY_AGENTS, "K": NUM_MODES, "M": LATENCY_PARTICLES, "T": HORIZON,
             "rows": rows}
+
+
+def measure_backends(planner_name: str = "probing", repeats: int = 40, batch_sizes: Sequence[int] = (1, 64),
+                     seed: int = 0) -> dict:
+    """``planner.backend: native`` (the whole solve in one C++ call where it covers the
+    planner) against ``torch`` (autograd), on the same scenes (:func:`_alternating`):
+    per batch size the median plan time of each [ms] and native / torch."""
+    from ..native import build_error, load
+    from ..planner import Planner
+    from ..planner.native_solve import native_solve_applies
+
+    if load() is None:
+        return {"skipped": f"the native kernels could not be built ({build_error()})"}
+    native = _planner_config(planner_name, backend="native")
+    rows = [{"B": r["B"], "repeats": r["repeats"], "native_ms": r["a_ms"], "torch_ms": r["b_ms"],
+             "ratio": r["ratio"], "pair_ratio_median": r["pair_ratio_median"]}
+            for r in _alternating(Planner(native), Planner(_planner_config(planner_name, backend="torch")),
+                                  batch_sizes, repeats, seed)]
+    return {"planner": planner_name, "native_solve": native_solve_applies(native, "cpu"), "N": LATENCY_AGENTS,
+            "K": NUM_MODES, "M": LATENCY_PARTICLES, "T": HORIZON, "rows": rows}
 
 
 # --------------------------------------------------------------------------- throughput (worker side)
@@ -612,6 +640,12 @@ def run_benchmark(planner: str = "probing", quick: bool = False, compile_: bool 
                                             batch_sizes=(1, 16) if quick else (1, 64))
     results["safety"]["section_s"] = time.perf_counter() - t0
 
+    say("backends: native vs torch")
+    t0 = time.perf_counter()
+    results["backends"] = measure_backends(planner, max(latency_repeats // 2, 5),
+                                           batch_sizes=(1, 16) if quick else (1, 64))
+    results["backends"]["section_s"] = time.perf_counter() - t0
+
     rows = []
     t0 = time.perf_counter()
     for n in agents:
@@ -768,6 +802,22 @@ def format_report(r: dict) -> str:
               "|---:|---:|---:|---:|---:|---:|"]
         L += [f"| {x['B']} | {x['repeats']} | {x['on_ms']:.2f} | {x['off_ms']:.2f} | {x['ratio']:.3f} "
               f"| {x['pair_ratio_median']:.3f} |" for x in sf["rows"]]
+        L += [""]
+
+    bk = r.get("backends")
+    if bk and "skipped" in bk:
+        L += ["### Backends: native against torch", "", f"Skipped: {bk['skipped']}.", ""]
+    elif bk:
+        L += ["### Backends: native against torch",
+              "",
+              f"The same random scenes (N={bk['N']}, K={bk['K']}, M={bk['M']}, T={bk['T']}) planned with "
+              f"`planner.backend` native ({'the whole solve in one C++ call' if bk['native_solve'] else 'native kernels in the torch solve'}) "
+              f"and torch (autograd), alternating call by call; medians.",
+              "",
+              "| B | repeats | native [ms] | torch [ms] | native / torch | median per-pair ratio |",
+              "|---:|---:|---:|---:|---:|---:|"]
+        L += [f"| {x['B']} | {x['repeats']} | {x['native_ms']:.2f} | {x['torch_ms']:.2f} | {x['ratio']:.3f} "
+              f"| {x['pair_ratio_median']:.3f} |" for x in bk["rows"]]
         L += [""]
 
     L += ["### Throughput and peak memory",
