@@ -76,11 +76,11 @@ template <typename scalar_t>
 void kl_rows(const scalar_t* dist, const scalar_t* s, const scalar_t* phi, const scalar_t* lw, const scalar_t* S,
              const scalar_t* Cbar, int64_t BN, int64_t K, int64_t M, scalar_t* kl, scalar_t* pi, scalar_t* q) {
   at::parallel_for(0, BN, 1, [&](int64_t r0, int64_t r1) {
-    std::vector<scalar_t> ell(K), w(M);
+    std::vector<scalar_t> scratch(3 * M), w(M);
     for (int64_t r = r0; r < r1; ++r) {
       for (int64_t m = 0; m < M; ++m) w[m] = std::exp(lw[r * M + m]);
       torchprobe_native::kl_agent<scalar_t>(dist + r * K, s + r * K * M, phi + r * M, lw + r * M, w.data(), S + r * K,
-                                            Cbar[r], K, M, kl + r * K, pi + r * K * M, q + r * K * M, ell.data());
+                                            Cbar[r], K, M, kl + r * K, pi + r * K * M, q + r * K * M, scratch.data());
     }
   });
 }

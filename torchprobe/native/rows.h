@@ -8,6 +8,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <vector>
 
@@ -16,6 +17,125 @@ namespace torchprobe_native {
 template <typename scalar_t>
 inline scalar_t softplus(scalar_t z) {  // torch.nn.functional.softplus (beta 1, threshold 20)
   return z > scalar_t(20) ? z : std::log1p(std::exp(z));
+}
+
+// exp and log as plain arithmetic on the bits, so that loops over particles vectorise
+// (the C library's exp and log are calls the compiler cannot). exp: x = n ln2 + r with
+// |r| <= ln2 / 2 (Cody-Waite), e^r by its Taylor polynomial (degree 13 for double, 7
+// for float: truncation below 0.05 ulp), 2^n built in the exponent field; about an ulp
+// from the library's. Below the smallest normal it returns 0, above 709 (88 for float)
+// inf; NaN stays NaN. log: x = 2^e m with m in [sqrt(1/2), sqrt(2)), log m = 2 atanh(s),
+// s = (m - 1) / (m + 1), by its odd series; for positive normal x (below the smallest
+// normal it gives -inf, for a negative x NaN, for inf inf).
+inline double fast_exp(double x) {
+  const double shift = 6755399441055744.0;  // 1.5 * 2^52: adding it rounds to an integer in the low bits
+  const double xc = x < -708.0 ? -708.0 : (x > 709.0 ? 709.0 : x);
+  const double t = xc * 1.4426950408889634 + shift, n = t - shift;
+  const double r = (xc - n * 6.93147180369123816490e-01) - n * 1.90821492927058770002e-10;
+  double p = 1.0 / 6227020800.0;
+  p = p * r + 1.0 / 479001600.0;
+  p = p * r + 1.0 / 39916800.0;
+  p = p * r + 1.0 / 3628800.0;
+  p = p * r + 1.0 / 362880.0;
+  p = p * r + 1.0 / 40320.0;
+  p = p * r + 1.0 / 5040.0;
+  p = p * r + 1.0 / 720.0;
+  p = p * r + 1.0 / 120.0;
+  p = p * r + 1.0 / 24.0;
+  p = p * r + 1.0 / 6.0;
+  p = p * r + 0.5;
+  p = p * r + 1.0;
+  p = p * r + 1.0;
+  int64_t ti, si;
+  std::memcpy(&ti, &t, 8);
+  std::memcpy(&si, &shift, 8);
+  const int64_t bits = (ti - si + 1023) << 52;
+  double scale;
+  std::memcpy(&scale, &bits, 8);
+  double y = p * scale;
+  y = x < -708.0 ? 0.0 : y;
+  y = x > 709.0 ? std::numeric_limits<double>::infinity() : y;
+  return y;
+}
+
+inline float fast_exp(float x) {
+  const float shift = 12582912.0f;  // 1.5 * 2^23
+  const float xc = x < -87.0f ? -87.0f : (x > 88.0f ? 88.0f : x);
+  const float t = xc * 1.44269504f + shift, n = t - shift;
+  const float r = (xc - n * 0.693359375f) - n * -2.12194440e-4f;
+  float p = 1.0f / 5040.0f;
+  p = p * r + 1.0f / 720.0f;
+  p = p * r + 1.0f / 120.0f;
+  p = p * r + 1.0f / 24.0f;
+  p = p * r + 1.0f / 6.0f;
+  p = p * r + 0.5f;
+  p = p * r + 1.0f;
+  p = p * r + 1.0f;
+  int32_t ti, si;
+  std::memcpy(&ti, &t, 4);
+  std::memcpy(&si, &shift, 4);
+  const int32_t bits = (ti - si + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, 4);
+  float y = p * scale;
+  y = x < -87.0f ? 0.0f : y;
+  y = x > 88.0f ? std::numeric_limits<float>::infinity() : y;
+  return y;
+}
+
+inline double fast_log(double x) {
+  int64_t bits;
+  std::memcpy(&bits, &x, 8);
+  // exponent and mantissa in [1, 2), then the mantissa moved into [sqrt(1/2), sqrt(2))
+  int64_t e = ((bits >> 52) & 0x7ff) - 1023;
+  int64_t mb = (bits & 0x000fffffffffffffLL) | 0x3ff0000000000000LL;
+  double m;
+  std::memcpy(&m, &mb, 8);
+  const bool high = m > 1.4142135623730951;
+  m = high ? 0.5 * m : m;
+  e = high ? e + 1 : e;
+  const double s = (m - 1.0) / (m + 1.0), s2 = s * s;
+  double p = 2.0 / 23.0;
+  p = p * s2 + 2.0 / 21.0;
+  p = p * s2 + 2.0 / 19.0;
+  p = p * s2 + 2.0 / 17.0;
+  p = p * s2 + 2.0 / 15.0;
+  p = p * s2 + 2.0 / 13.0;
+  p = p * s2 + 2.0 / 11.0;
+  p = p * s2 + 2.0 / 9.0;
+  p = p * s2 + 2.0 / 7.0;
+  p = p * s2 + 2.0 / 5.0;
+  p = p * s2 + 2.0 / 3.0;
+  p = p * s2 + 2.0;
+  const double de = static_cast<double>(e);
+  const double y = de * 6.93147180369123816490e-01 + (s * p + de * 1.90821492927058770002e-10);
+  double out = x > std::numeric_limits<double>::max() ? x : y;  // inf stays inf
+  out = x < std::numeric_limits<double>::min() ? -std::numeric_limits<double>::infinity() : out;
+  return x < 0.0 ? std::numeric_limits<double>::quiet_NaN() : out;
+}
+
+inline float fast_log(float x) {
+  int32_t bits;
+  std::memcpy(&bits, &x, 4);
+  int32_t e = ((bits >> 23) & 0xff) - 127;
+  int32_t mb = (bits & 0x007fffff) | 0x3f800000;
+  float m;
+  std::memcpy(&m, &mb, 4);
+  const bool high = m > 1.41421356f;
+  m = high ? 0.5f * m : m;
+  e = high ? e + 1 : e;
+  const float s = (m - 1.0f) / (m + 1.0f), s2 = s * s;
+  float p = 2.0f / 11.0f;
+  p = p * s2 + 2.0f / 9.0f;
+  p = p * s2 + 2.0f / 7.0f;
+  p = p * s2 + 2.0f / 5.0f;
+  p = p * s2 + 2.0f / 3.0f;
+  p = p * s2 + 2.0f;
+  const float de = static_cast<float>(e);
+  const float y = de * 0.693359375f + (s * p + de * -2.12194440e-4f);
+  float out = x > std::numeric_limits<float>::max() ? x : y;  // inf stays inf
+  out = x < std::numeric_limits<float>::min() ? -std::numeric_limits<float>::infinity() : out;
+  return x < 0.0f ? std::numeric_limits<float>::quiet_NaN() : out;
 }
 
 template <typename scalar_t>
@@ -190,56 +310,79 @@ scalar_t soft_barrier_row(const scalar_t* ego, int64_t ego_stride, const scalar_
 // KL(b || b'_k) of one agent's K modes for logits l_km = s_km + c_m d_k (ParticleKL):
 // dist (K), s (K, M), c (M), lw (M) normalised log-weights and w (M) their exp, S (K),
 // Cbar. Writes kl (K), the softmax pi (K, M) and the posterior weights q (K, M) that
-// the backward reads; ell (K) is scratch. q_km = w_m pi_km / Z_k is formed directly,
-// and in the log domain only for a mode whose Z_k would underflow.
+// the backward reads; scratch holds 3 M. q_km = w_m pi_km / Z_k is formed directly,
+// and in the log domain only for a mode whose Z_k would underflow. The loops run
+// over the particles, contiguous, so that they vectorise.
 template <typename scalar_t>
 void kl_agent(const scalar_t* dist, const scalar_t* s, const scalar_t* c, const scalar_t* lw, const scalar_t* w,
               const scalar_t* S, scalar_t Cbar, int64_t K, int64_t M, scalar_t* kl, scalar_t* pi, scalar_t* q,
-              scalar_t* ell) {
+              scalar_t* scratch) {
+  scalar_t* top = scratch;
+  scalar_t* inv = scratch + M;
+  scalar_t* Lm = scratch + 2 * M;
+  const scalar_t neg_inf = -std::numeric_limits<scalar_t>::infinity();
+  for (int64_t m = 0; m < M; ++m) top[m] = neg_inf;
+  for (int64_t k = 0; k < K; ++k) {  // the logits, into pi for now, and their largest per particle
+    const scalar_t dk = dist[k];
+    const scalar_t* sk = s + k * M;
+    scalar_t* pk = pi + k * M;
+#pragma omp simd
+    for (int64_t m = 0; m < M; ++m) {
+      const scalar_t e = sk[m] + c[m] * dk;
+      pk[m] = e;
+      top[m] = e > top[m] ? e : top[m];
+    }
+  }
+  for (int64_t m = 0; m < M; ++m) inv[m] = 0;
+  for (int64_t k = 0; k < K; ++k) {
+    scalar_t* pk = pi + k * M;
+#pragma omp simd
+    for (int64_t m = 0; m < M; ++m) {
+      const scalar_t x = fast_exp(pk[m] - top[m]);
+      pk[m] = x;
+      inv[m] += x;
+    }
+  }
   scalar_t wL = 0;  // sum_m w_m L_m
+#pragma omp simd reduction(+ : wL)
   for (int64_t m = 0; m < M; ++m) {
-    scalar_t top = -std::numeric_limits<scalar_t>::infinity();
-    for (int64_t k = 0; k < K; ++k) {
-      ell[k] = s[k * M + m] + c[m] * dist[k];
-      top = std::max(top, ell[k]);
-    }
-    scalar_t sum = 0;
-    for (int64_t k = 0; k < K; ++k) {
-      const scalar_t x = std::exp(ell[k] - top);
-      pi[k * M + m] = x;
-      sum += x;
-    }
-    const scalar_t inv = scalar_t(1) / sum, Lm = top + std::log(sum);
-    for (int64_t k = 0; k < K; ++k) {
-      pi[k * M + m] *= inv;
-      q[k * M + m] = ell[k] - Lm;  // log pi, for a mode that needs the log domain below
-    }
-    wL += w[m] * Lm;
+    Lm[m] = top[m] + fast_log(inv[m]);
+    inv[m] = scalar_t(1) / inv[m];
+    wL += w[m] * Lm[m];
+  }
+  for (int64_t k = 0; k < K; ++k) {
+    scalar_t* pk = pi + k * M;
+#pragma omp simd
+    for (int64_t m = 0; m < M; ++m) pk[m] *= inv[m];
   }
   const scalar_t tiny = std::numeric_limits<scalar_t>::min() * scalar_t(1e8);
   for (int64_t k = 0; k < K; ++k) {
     scalar_t* qk = q + k * M;
     const scalar_t* pk = pi + k * M;
     scalar_t z = 0;
+#pragma omp simd reduction(+ : z)
     for (int64_t m = 0; m < M; ++m) z += w[m] * pk[m];
     scalar_t log_z;
     if (z > tiny) {
-      const scalar_t inv = scalar_t(1) / z;
-      for (int64_t m = 0; m < M; ++m) qk[m] = w[m] * pk[m] * inv;
+      const scalar_t iz = scalar_t(1) / z;
+#pragma omp simd
+      for (int64_t m = 0; m < M; ++m) qk[m] = w[m] * pk[m] * iz;
       log_z = std::log(z);
     } else {  // log-sum-exp of log pi + lw
-      scalar_t top = -std::numeric_limits<scalar_t>::infinity();
+      const scalar_t dk = dist[k];
+      const scalar_t* sk = s + k * M;
+      scalar_t hi = neg_inf;
       for (int64_t m = 0; m < M; ++m) {
-        qk[m] += lw[m];
-        top = std::max(top, qk[m]);
+        qk[m] = sk[m] + c[m] * dk - Lm[m] + lw[m];
+        hi = std::max(hi, qk[m]);
       }
       scalar_t zz = 0;
       for (int64_t m = 0; m < M; ++m) {
-        qk[m] = std::exp(qk[m] - top);
+        qk[m] = std::exp(qk[m] - hi);
         zz += qk[m];
       }
       for (int64_t m = 0; m < M; ++m) qk[m] /= zz;
-      log_z = top + std::log(zz);
+      log_z = hi + std::log(zz);
     }
     kl[k] = log_z - (S[k] + Cbar * dist[k] - wL);
   }
@@ -247,21 +390,36 @@ void kl_agent(const scalar_t* dist, const scalar_t* s, const scalar_t* c, const 
 
 // The gradient of sum_k g_k KL_k with respect to dist (K), from kl_agent's pi and q
 // (ParticleKL.backward): g_j (sum_m q_jm c_m - Cbar) - sum_m c_m pi_jm (sum_k g_k q_km - w_m sum_k g_k).
+// scratch holds M.
 template <typename scalar_t>
 void kl_agent_backward(const scalar_t* g, const scalar_t* pi, const scalar_t* q, const scalar_t* c,
-                       const scalar_t* w, scalar_t Cbar, int64_t K, int64_t M, scalar_t* grad) {
+                       const scalar_t* w, scalar_t Cbar, int64_t K, int64_t M, scalar_t* grad, scalar_t* scratch) {
   scalar_t gsum = 0;
   for (int64_t k = 0; k < K; ++k) {
     gsum += g[k];
+    const scalar_t* qk = q + k * M;
     scalar_t a = 0;
-    for (int64_t m = 0; m < M; ++m) a += q[k * M + m] * c[m];
+#pragma omp simd reduction(+ : a)
+    for (int64_t m = 0; m < M; ++m) a += qk[m] * c[m];
     grad[k] = g[k] * (a - Cbar);
   }
-  for (int64_t m = 0; m < M; ++m) {
-    scalar_t G = 0;
-    for (int64_t k = 0; k < K; ++k) G += g[k] * q[k * M + m];
-    const scalar_t inner = c[m] * (G - w[m] * gsum);
-    for (int64_t k = 0; k < K; ++k) grad[k] -= pi[k * M + m] * inner;
+  scalar_t* inner = scratch;  // c_m (sum_k g_k q_km - w_m sum_k g_k)
+#pragma omp simd
+  for (int64_t m = 0; m < M; ++m) inner[m] = -w[m] * gsum;
+  for (int64_t k = 0; k < K; ++k) {
+    const scalar_t gk = g[k];
+    const scalar_t* qk = q + k * M;
+#pragma omp simd
+    for (int64_t m = 0; m < M; ++m) inner[m] += gk * qk[m];
+  }
+#pragma omp simd
+  for (int64_t m = 0; m < M; ++m) inner[m] *= c[m];
+  for (int64_t k = 0; k < K; ++k) {
+    const scalar_t* pk = pi + k * M;
+    scalar_t acc = 0;
+#pragma omp simd reduction(+ : acc)
+    for (int64_t m = 0; m < M; ++m) acc += pk[m] * inner[m];
+    grad[k] -= acc;
   }
 }
 
