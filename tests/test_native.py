@@ -4,6 +4,7 @@ backend switch, and the torch fallback where they cannot be built."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import subprocess
 import sys
@@ -121,3 +122,26 @@ def test_native_check_equals_the_torch_check(seed):
                         for v in x)
     # the cases cover both outcomes of both parts
     assert seen == {("footprint", True), ("footprint", False), ("terminal", True), ("terminal", False)}
+
+
+@pytest.mark.parametrize("dtype, ulps", [(torch.float32, 2), (torch.float64, 2)])
+def test_fast_exp_and_log_within_ulps_of_the_library(dtype, ulps):
+    # the kernels' vectorisable exp and log (native/rows.h) against torch's, over their range
+    native.load()
+    fi = torch.finfo(dtype)
+    lo = -87.0 if dtype == torch.float32 else -708.0
+    x = torch.cat([torch.linspace(lo, -lo, 200_001, dtype=torch.float64),
+                   torch.tensor([0.0, 1e-30, -1e-30, 0.5, 1.0, 2.0])]).to(dtype)
+    e, _ = torch.ops.torchprobe.fast_exp_log(x)
+    ref = torch.exp(x.double())
+    assert float(((e.double() - ref).abs() / (ref * fi.eps)).max()) <= ulps
+    pos = torch.cat([torch.logspace(-37 if dtype == torch.float32 else -307, 37 if dtype == torch.float32 else 307,
+                                    200_001, dtype=torch.float64), torch.tensor([1.0, 2.0, 0.999999, 1.000001])])
+    _, lg = torch.ops.torchprobe.fast_exp_log(pos.to(dtype))
+    ref = torch.log(pos.to(dtype).double())
+    # absolute in ulps of max(|log x|, 1): near x = 1 log x -> 0 and the bound is absolute there
+    assert float(((lg.double() - ref).abs() / (ref.abs().clamp_min(1.0) * fi.eps)).max()) <= ulps
+    special = torch.tensor([math.nan, math.inf, -math.inf, 0.0, -1.0, 1e4, -1e4], dtype=dtype)
+    e, lg = torch.ops.torchprobe.fast_exp_log(special)
+    assert math.isnan(e[0]) and e[1] == math.inf and e[2] == 0 and e[3] == 1 and e[5] == math.inf and e[6] == 0
+    assert math.isnan(lg[0]) and lg[1] == math.inf and lg[3] == -math.inf and math.isnan(lg[4])

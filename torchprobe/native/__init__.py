@@ -51,10 +51,11 @@ def load() -> Any:
 
                 # an operator library (torch.ops.torchprobe.*), not a Python module: no pybind11 to compile
                 # -fopenmp-simd: the particle loops' simd pragmas, no OpenMP runtime; -fno-trapping-math
-                # lets comparisons become selects there (no FP traps are relied on; NaN and inf stay IEEE)
+                # lets comparisons become selects there and -fno-math-errno sqrt an instruction (no FP traps
+                # nor errno are relied on; NaN and inf stay IEEE)
                 digest = hashlib.sha1(b"".join(p.read_bytes() for p in _HEADERS)).hexdigest()[:16]
                 cpp_extension.load(name="torchprobe_native", sources=[str(p) for p in _SOURCES],
-                                   extra_cflags=["-O3", "-fopenmp-simd", "-fno-trapping-math", f"-DTORCHPROBE_HEADERS={digest}"], is_python_module=False,
+                                   extra_cflags=["-O3", "-fopenmp-simd", "-fno-trapping-math", "-fno-math-errno", f"-DTORCHPROBE_HEADERS={digest}"], is_python_module=False,
                                    verbose=bool(os.environ.get("TORCHPROBE_NATIVE_VERBOSE")))
                 _module = torch.ops.torchprobe
             except Exception as e:  # no compiler, no ninja, a failed build: the torch path runs

@@ -108,9 +108,26 @@ std::vector<at::Tensor> particle_kl(const at::Tensor& dist, const at::Tensor& st
   return {kl, pi, q};
 }
 
+// rows.h's exp and log elementwise, for the tests against the library's (tests/test_native.py).
+std::vector<at::Tensor> fast_exp_log(const at::Tensor& x) {
+  auto in = x.contiguous();
+  auto e = at::empty_like(in), l = at::empty_like(in);
+  AT_DISPATCH_FLOATING_TYPES(in.scalar_type(), "fast_exp_log", [&] {
+    const scalar_t* xp = in.data_ptr<scalar_t>();
+    scalar_t* ep = e.data_ptr<scalar_t>();
+    scalar_t* lp = l.data_ptr<scalar_t>();
+    for (int64_t i = 0; i < in.numel(); ++i) {
+      ep[i] = torchprobe_native::fast_exp(xp[i]);
+      lp[i] = torchprobe_native::fast_log(xp[i]);
+    }
+  });
+  return {e, l};
+}
+
 }  // namespace
 
 TORCH_LIBRARY_FRAGMENT(torchprobe, m) {
+  m.def("fast_exp_log(Tensor x) -> Tensor[]");
   m.def("soft_barrier(Tensor ego_pos, Tensor? risk_pos, Tensor means, Tensor prec, Tensor bures2, Tensor probs, "
         "Tensor mask, float alpha, float L, float beta) -> Tensor[]");
   m.def("particle_kl(Tensor dist, Tensor static_logits, Tensor phi, Tensor log_weights, Tensor S, Tensor Cbar) "
@@ -120,4 +137,5 @@ TORCH_LIBRARY_FRAGMENT(torchprobe, m) {
 TORCH_LIBRARY_IMPL(torchprobe, CPU, m) {
   m.impl("soft_barrier", &soft_barrier);
   m.impl("particle_kl", &particle_kl);
+  m.impl("fast_exp_log", &fast_exp_log);
 }

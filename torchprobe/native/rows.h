@@ -26,7 +26,7 @@ inline scalar_t softplus(scalar_t z) {  // torch.nn.functional.softplus (beta 1,
 // from the library's. Below the smallest normal it returns 0, above 709 (88 for float)
 // inf; NaN stays NaN. log: x = 2^e m with m in [sqrt(1/2), sqrt(2)), log m = 2 atanh(s),
 // s = (m - 1) / (m + 1), by its odd series; for positive normal x (below the smallest
-// normal it gives -inf, for a negative x NaN, for inf inf).
+// normal it gives -inf, for a negative x or NaN NaN, for inf inf).
 inline double fast_exp(double x) {
   const double shift = 6755399441055744.0;  // 1.5 * 2^52: adding it rounds to an integer in the low bits
   const double xc = x < -708.0 ? -708.0 : (x > 709.0 ? 709.0 : x);
@@ -111,7 +111,8 @@ inline double fast_log(double x) {
   const double y = de * 6.93147180369123816490e-01 + (s * p + de * 1.90821492927058770002e-10);
   double out = x > std::numeric_limits<double>::max() ? x : y;  // inf stays inf
   out = x < std::numeric_limits<double>::min() ? -std::numeric_limits<double>::infinity() : out;
-  return x < 0.0 ? std::numeric_limits<double>::quiet_NaN() : out;
+  out = x < 0.0 ? std::numeric_limits<double>::quiet_NaN() : out;
+  return x != x ? x : out;  // NaN stays NaN
 }
 
 inline float fast_log(float x) {
@@ -135,7 +136,8 @@ inline float fast_log(float x) {
   const float y = de * 0.693359375f + (s * p + de * -2.12194440e-4f);
   float out = x > std::numeric_limits<float>::max() ? x : y;  // inf stays inf
   out = x < std::numeric_limits<float>::min() ? -std::numeric_limits<float>::infinity() : out;
-  return x < 0.0f ? std::numeric_limits<float>::quiet_NaN() : out;
+  out = x < 0.0f ? std::numeric_limits<float>::quiet_NaN() : out;
+  return x != x ? x : out;  // NaN stays NaN
 }
 
 template <typename scalar_t>
@@ -186,15 +188,22 @@ scalar_t footprint_row(const scalar_t* eb, const scalar_t* middle, const scalar_
                        const scalar_t* velocity, const scalar_t* offsets, const std::vector<int64_t>& steps,
                        int64_t N, int64_t K, int64_t T, int64_t C, const FootConsts<scalar_t>& k, scalar_t* gb) {
   const int64_t S = static_cast<int64_t>(steps.size());
+  // the ego's heading per step, once (not once per agent mode)
+  thread_local std::vector<scalar_t> trig;
+  trig.resize(2 * T);
+  for (int64_t t = 0; t < T; ++t) {
+    trig[2 * t] = std::cos(eb[t * 4 + 2]);
+    trig[2 * t + 1] = std::sin(eb[t * 4 + 2]);
+  }
   scalar_t acc = 0;
   for (int64_t nk = 0; nk < N * K; ++nk) {
     const scalar_t w0 = guarded[nk];
     for (int64_t t = 0; t < T; ++t) {
       const int64_t e = nk * T + t;
-      const scalar_t x = eb[t * 4], y = eb[t * 4 + 1], th = eb[t * 4 + 2];
+      const scalar_t x = eb[t * 4], y = eb[t * 4 + 1];
       const scalar_t dx = x - middle[e], dy = y - middle[plane + e];
       if (!(dx * dx + dy * dy < screen2[e])) continue;  // too far apart to cost anything, or not guarded
-      const scalar_t c = std::cos(th), s = std::sin(th);
+      const scalar_t c = trig[2 * t], s = trig[2 * t + 1];
       const scalar_t tx = tangent[e], ty = tangent[plane + e];
       // the closest pair of cover circles binds (first minimum, as torch's min)
       scalar_t best = std::numeric_limits<scalar_t>::infinity(), bx = 0, by = 0, bo = 0;
@@ -257,51 +266,61 @@ scalar_t footprint_row(const scalar_t* eb, const scalar_t* middle, const scalar_
 // Soft barrier of one plan's positions ego (T, 2) against one scene's modes: means
 // (N, K, T, 2), prec (N, K, T, 4), bures2 (N, K, T), probs (N, K), mask (N); risk_pos
 // (T, 2) or null (the risk on the plan). Writes risk (N, K, T), adds the cost's
-// gradient with respect to ego to grad (T, 2) with `stride` between steps, returns the cost.
+// gradient with respect to ego to grad (T, 2) with `stride` between steps, returns the
+// cost. The loop over steps vectorises: softplus is log(1 + e^z) (torch's log1p differs
+// by at most an ulp of 1 where e^z is that small).
 template <typename scalar_t>
 scalar_t soft_barrier_row(const scalar_t* ego, int64_t ego_stride, const scalar_t* risk_pos, const scalar_t* means,
                           const scalar_t* prec, const scalar_t* bures2, const scalar_t* probs, const bool* mask,
                           int64_t N, int64_t K, int64_t T, scalar_t alpha, scalar_t L, scalar_t beta, scalar_t* risk,
                           scalar_t* grad, int64_t grad_stride) {
   const bool on_plan = risk_pos == nullptr;
+  const scalar_t one = 1, zero = 0, half = 0.5;
   scalar_t acc = 0;
   for (int64_t n = 0; n < N; ++n) {
     const bool live = mask[n];
     for (int64_t k = 0; k < K; ++k) {
       const int64_t nk = n * K + k;
       const scalar_t p = probs[nk];
-      for (int64_t t = 0; t < T; ++t) {
-        const int64_t e = nk * T + t;
-        const scalar_t mx = means[e * 2], my = means[e * 2 + 1];
-        const scalar_t dx = ego[t * ego_stride] - mx, dy = ego[t * ego_stride + 1] - my;
-        const scalar_t* P = prec + e * 4;
-        const scalar_t pxx = P[0], pxy = scalar_t(0.5) * (P[1] + P[2]), pyy = P[3];
-        const scalar_t Pdx = pxx * dx + pxy * dy, Pdy = pxy * dx + pyy * dy;
-        const scalar_t m = std::sqrt(std::max(dx * Pdx + dy * Pdy, scalar_t(0)));
-        scalar_t rx = dx, ry = dy;
-        if (!on_plan) {
-          rx = risk_pos[t * 2] - mx;
-          ry = risk_pos[t * 2 + 1] - my;
+      const scalar_t* mu = means + nk * T * 2;
+      const scalar_t* P = prec + nk * T * 4;
+      const scalar_t* b2 = bures2 + nk * T;
+      scalar_t* rk = risk + nk * T;
+      if (!live) {  // the risk only (the information term's cutoff reads it)
+        for (int64_t t = 0; t < T; ++t) {
+          const scalar_t rx = (on_plan ? ego[t * ego_stride] : risk_pos[t * 2]) - mu[t * 2];
+          const scalar_t ry = (on_plan ? ego[t * ego_stride + 1] : risk_pos[t * 2 + 1]) - mu[t * 2 + 1];
+          const scalar_t W = std::sqrt(std::max(rx * rx + ry * ry + b2[t], zero));
+          rk[t] = p * (one + fast_exp(-alpha * W));
         }
-        const scalar_t W = std::sqrt(std::max(rx * rx + ry * ry + bures2[e], scalar_t(0)));
-        const scalar_t ex = std::exp(-alpha * W);
-        const scalar_t r = p * (scalar_t(1) + ex);
-        risk[e] = r;
-        if (!live) continue;
-        const scalar_t q = m - L * r;
-        acc += softplus(-beta * q);
-        // d softplus(-beta q) / dq = -beta sigmoid(-beta q); d|d|_P/dp = P d / |d|_P (0 at the kink)
-        const scalar_t s = -beta / (scalar_t(1) + std::exp(beta * q));
-        const scalar_t inv_m = m > 0 ? scalar_t(1) / m : scalar_t(0);
-        scalar_t gx = Pdx * inv_m, gy = Pdy * inv_m;
-        if (on_plan) {  // q = m - L r, dr/dp = -alpha p e d / W
-          const scalar_t kk = L * alpha * p * ex * (W > 0 ? scalar_t(1) / W : scalar_t(0));
-          gx += kk * dx;
-          gy += kk * dy;
-        }
-        grad[t * grad_stride] += s * gx;
-        grad[t * grad_stride + 1] += s * gy;
+        continue;
       }
+      scalar_t part = 0;
+#pragma omp simd reduction(+ : part)
+      for (int64_t t = 0; t < T; ++t) {
+        const scalar_t dx = ego[t * ego_stride] - mu[t * 2], dy = ego[t * ego_stride + 1] - mu[t * 2 + 1];
+        const scalar_t pxx = P[t * 4], pxy = half * (P[t * 4 + 1] + P[t * 4 + 2]), pyy = P[t * 4 + 3];
+        const scalar_t Pdx = pxx * dx + pxy * dy, Pdy = pxy * dx + pyy * dy;
+        const scalar_t m2 = dx * Pdx + dy * Pdy;
+        const scalar_t m = std::sqrt(m2 < zero ? zero : m2);  // NaN stays NaN: the row falls back
+        const scalar_t rx = on_plan ? dx : risk_pos[t * 2] - mu[t * 2];
+        const scalar_t ry = on_plan ? dy : risk_pos[t * 2 + 1] - mu[t * 2 + 1];
+        const scalar_t w2 = rx * rx + ry * ry + b2[t];
+        const scalar_t W = std::sqrt(w2 < zero ? zero : w2);
+        const scalar_t ex = fast_exp(-alpha * W);
+        const scalar_t r = p * (one + ex);
+        rk[t] = r;
+        const scalar_t q = m - L * r, z = -beta * q;
+        part += z > scalar_t(20) ? z : fast_log(one + fast_exp(z));
+        // d softplus(-beta q) / dq = -beta sigmoid(-beta q); d|d|_P/dp = P d / |d|_P (0 at the kink)
+        const scalar_t sg = -beta / (one + fast_exp(beta * q));
+        const scalar_t inv_m = m > zero ? one / m : zero;
+        // q = m - L r, dr/dp = -alpha p e d / W where the risk is on the plan
+        const scalar_t kk = on_plan ? L * alpha * p * ex * (W > zero ? one / W : zero) : zero;
+        grad[t * grad_stride] += sg * (Pdx * inv_m + kk * dx);
+        grad[t * grad_stride + 1] += sg * (Pdy * inv_m + kk * dy);
+      }
+      acc += part;
     }
   }
   return acc;
