@@ -517,8 +517,9 @@ class PlannerConfig(CheckedConfig):
     guesses: tuple[str, ...] = ("warm", "coast", "brake", "accelerate")  # initial guesses solved side by side
     fallback_decel: float = 3.0  # [m/s²] braking of the safe fallback plan
     compile: bool = False  # torch.compile the Adam step (eager stays the reference)
-    # kernels of the terms that have a native one (torchprobe.native: the safety layer's
-    # footprint term): auto takes native on the CPU where it builds, else torch (one warning)
+    # torchprobe.native's C++ kernels, and for probing / no_probing the whole Adam solve in one
+    # call (planner/native_solve.py): auto takes native on the CPU where it builds, else torch
+    # (one warning); torch is the autograd reference
     backend: Literal["auto", "native", "torch"] = "auto"
     objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
     chance: ChanceConfig = field(default_factory=ChanceConfig)
