@@ -12,6 +12,7 @@ import torch
 
 from torchprobe.config import PlannerConfig, SafetyConfig
 from torchprobe.planner import Planner
+from torchprobe.planner.fallback import constant_plan, escape_plan, fallback_accels
 from torchprobe.safety.geometry import boxes_overlap
 from torchprobe.safety.layer import (agent_bodies, barrier, check_plans, cover_radius, follower_entries, footprint_margins,
                                      guarded_modes, rss_margins)
@@ -187,8 +188,6 @@ ESCAPES = [
 
 @pytest.mark.parametrize("follower, want", ESCAPES)
 def test_escape_takes_the_first_fallback_that_passes(follower, want):
-    from torchprobe.planner.fallback import constant_plan, escape_plan, fallback_accels
-
     x, v = follower
     s = lane_scene([(x, 0.0, v)], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.0, 8.0))
     esc = escape_plan(s.ego.state, s.prediction, CFG, fallback_accels(3.0, 5.0, 3.0), 5.0, 0.1)
@@ -200,9 +199,32 @@ def test_escape_takes_the_first_fallback_that_passes(follower, want):
         assert not bool(check_plans(constant_plan(s.ego.state, 25, 0.1, a)[1], s.prediction, CFG, 5.0, 0.1).ok[0])
 
 
-def test_escape_without_a_passing_fallback_brakes_at_the_bound_and_batches():
-    from torchprobe.planner.fallback import escape_plan, fallback_accels
+def test_escape_keeps_out_of_a_crossing_car_before_it_keeps_the_stop_distance():
+    # ego at 8 m/s along +x; a car crossing at x = 9.5 (along +y, reaching the ego's lane at
+    # about 1.4 s) and a car standing at x = 45. Braking (gently or hard) or holding leaves
+    # the ego in the crossing car's path; clearing ahead at +3 m/s² passes just in front of
+    # it (bodies apart, covers touching: every option's margin is 0) but ends the horizon at
+    # 15.5 m/s, short of the 25.6 m RSS distance to the standing car (intersection seed 5017:
+    # the braking bound, first among equal margins, stopped the ego in a crossing car's path)
+    T, dt = 25, 0.1
+    t = torch.arange(1, T + 1, dtype=torch.float64) * dt
+    crossing = torch.stack([torch.full_like(t, 9.5), -14.0 + 8.0 * t], -1)
+    standing = torch.tensor([45.0, 0.0], dtype=torch.float64).expand(T, 2)
+    means = torch.stack([crossing, standing])[None, :, None]  # (1, 2, 1, T, 2)
+    covs = 0.01 * torch.eye(2, dtype=torch.float64).expand(1, 2, 1, T, 2, 2)
+    pred = GaussianMixture(means, covs.contiguous(), torch.ones(1, 2, 1, dtype=torch.float64),
+                           torch.ones(1, 2, dtype=torch.bool))
+    ego = torch.tensor([[0.0, 0.0, 0.0, 8.0]], dtype=torch.float64)
+    accels = fallback_accels(3.0, 5.0, 3.0)
+    checks = {a: check_plans(constant_plan(ego, T, dt, a)[1], pred, CFG, 5.0, dt) for a in accels}
+    assert not any(bool(c.footprint_ok[0]) for a, c in checks.items() if a <= 0)
+    assert bool(checks[3.0].footprint_ok[0]) and not bool(checks[3.0].terminal_ok[0])
+    assert all(float(c.min_margin[0]) == 0.0 for c in checks.values())
+    esc = escape_plan(ego, pred, CFG, accels, 5.0, dt)
+    assert float(esc.accel[0]) == 3.0 and not bool(esc.ok[0])
 
+
+def test_escape_without_a_passing_fallback_brakes_at_the_bound_and_batches():
     # a car standing 6 m ahead of an ego at 10 m/s: every fallback hits it, braking hardest least
     stand = lane_scene([(6.0, 0.0, 0.0)], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.0, 10.0))
     esc = escape_plan(stand.ego.state, stand.prediction, CFG, fallback_accels(3.0, 5.0, 3.0), 5.0, 0.1)

@@ -58,27 +58,34 @@ class Escape:
 
 def escape_plan(state0: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, accels: tuple[float, ...],
                 brake: float, dt: float, native: bool = False) -> Escape:
-    """Straight ahead at one of ``accels`` (:func:`fallback_accels`): per scene the first
-    that passes the final check (:func:`check_plans`); where none does, the one with the
-    largest margin, the braking bound ``accels[2]`` first among equals. Braking alone is no
-    escape from a follower close behind, nor standing still from a car that turns into the
-    ego. state0 (B, 4), prediction (B, N, K, T, ·); brake [m/s²] the braking bound."""
+    """Straight ahead at one of ``accels`` (:func:`fallback_accels`), per scene by the final
+    check (:func:`check_plans`): the first that passes it; else the first that keeps the
+    ego's body out of every guarded mode along the horizon and fails only the terminal
+    condition (a predicted contact is worse than a stop distance short beyond the horizon);
+    else the one whose first contact comes latest, the braking bound ``accels[2]`` first
+    among equals. Braking alone is no escape from a follower close behind, nor standing
+    still in the path of a crossing car. state0 (B, 4), prediction (B, N, K, T, ·); brake
+    [m/s²] the braking bound. ``native`` is accepted for symmetry: the contact times come
+    from the torch check, and the fallback runs only where no solved plan passed."""
     T = prediction.means.shape[-2]
     B = state0.shape[0]
     bodies = agent_bodies(prediction.means, cfg, dt)
-    us, xs, passes, gaps = [], [], [], []
+    us, xs, res = [], [], []
     for a in accels:
         u, x = constant_plan(state0, T, dt, a)
-        res = check_plans(x, prediction, cfg, brake, dt, bodies, native=native)
         us.append(u)
         xs.append(x)
-        passes.append(res.ok)
-        gaps.append(res.min_margin)
-    ok, gap = torch.stack(passes), torch.stack(gaps)  # (A, B)
-    first_ok = ok.to(torch.int8).argmax(0)  # argmax returns the first maximum
+        res.append(check_plans(x, prediction, cfg, brake, dt, bodies, native=False))
+    ok = torch.stack([r.ok for r in res])  # (A, B)
+    clear = torch.stack([r.footprint_ok for r in res])
+    first_hit = torch.stack([r.first_hit for r in res])
+    gap = torch.stack([r.min_margin for r in res])
+    # argmax returns the first maximum: the preference order among equals
+    first_ok = ok.to(torch.int8).argmax(0)
+    first_clear = clear.to(torch.int8).argmax(0)
     order = torch.tensor([2] + [i for i in range(len(accels)) if i != 2], device=state0.device)
-    widest = order[gap[order].argmax(0)]
-    pick = torch.where(ok.any(0), first_ok.to(widest.dtype), widest)
+    latest = order[first_hit[order].argmax(0)]
+    pick = torch.where(ok.any(0), first_ok, torch.where(clear.any(0), first_clear, latest))
     rows = torch.arange(B, device=state0.device)
     return Escape(controls=torch.stack(us)[pick, rows], states=torch.stack(xs)[pick, rows], ok=ok.any(0),
                   margin=gap[pick, rows], accel=torch.tensor(accels, dtype=state0.dtype, device=state0.device)[pick])

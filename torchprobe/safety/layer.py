@@ -203,12 +203,15 @@ class SafetyCheck:
         min_margin: (B,) [m] the smallest cover-to-cover margin to a guarded mode along
             the plan (a lower bound of the body distance; the disc's distance for an agent
             of unknown heading; inf where none; 0 where the bodies overlap).
+        first_hit: (B,) the first step (1..T) at which the bodies overlap, T + 1 where they
+            never do; None from the native check, which does not compute it.
     """
 
     ok: Tensor
     footprint_ok: Tensor
     terminal_ok: Tensor
     min_margin: Tensor
+    first_hit: Tensor | None = None
 
 
 def check_plans(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, brake: float, dt: float,
@@ -233,7 +236,12 @@ def check_plans(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
         disc = box_disc_distance(e_pos, e_th, prediction.means, body_radius(cfg), cfg.length + 2 * m,
                                  cfg.width + 2 * m)
         hit = torch.where(bodies.known, box_hit, disc <= 0) & ~follower_entries(ego, bodies, cfg, dt)
-        footprint_ok = ~(hit & guarded).flatten(1).any(1)
+        hit_t = (hit & guarded).flatten(1, 2).any(1)  # (B, T)
+        footprint_ok = ~hit_t.any(1)
+        T = hit_t.shape[1]
+        steps = torch.arange(1, T + 1, device=hit_t.device)
+        first_hit = torch.where(hit_t, steps, torch.full_like(steps, T + 1)).amin(1) if T else \
+            torch.ones(states.shape[0], dtype=torch.long, device=states.device)
         # distance where it is cheap to have: the disc's for unknown headings, the cover's otherwise
         gap = torch.where(bodies.known, footprint_margins(ego, bodies, cfg).clamp_min(0.0), disc.clamp_min(0.0))
         gap = torch.where(hit, torch.zeros_like(gap), gap)
@@ -245,7 +253,7 @@ def check_plans(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
         else:
             terminal_ok = torch.ones_like(footprint_ok)
         return SafetyCheck(ok=footprint_ok & terminal_ok, footprint_ok=footprint_ok, terminal_ok=terminal_ok,
-                           min_margin=min_margin)
+                           min_margin=min_margin, first_hit=first_hit)
 
 
 def _check_native(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, brake: float, dt: float,
