@@ -751,6 +751,18 @@ def _contended_rows(r: dict) -> list[str]:
             if x.get("cpu_per_wall") is not None and x["cpu_per_wall"] < 0.8 * threads]
 
 
+def _paired_table(title: str, text: str, names: tuple[str, str, str], rows: list[dict],
+                  keys: tuple[str, str]) -> list[str]:
+    """A section of two planners timed against each other (:func:`_alternating`)."""
+    a, b, ratio = names
+    out = [title, "", text, "",
+           f"| B | repeats | {a} [ms] | {b} [ms] | {ratio} | median per-pair ratio |",
+           "|---:|---:|---:|---:|---:|---:|"]
+    out += [f"| {x['B']} | {x['repeats']} | {x[keys[0]]:.2f} | {x[keys[1]]:.2f} | {x['ratio']:.3f} "
+            f"| {x['pair_ratio_median']:.3f} |" for x in rows]
+    return out + [""]
+
+
 def format_report(r: dict) -> str:
     """The Markdown report printed to stdout."""
     h, s = r["header"], r["settings"]
@@ -793,32 +805,20 @@ def format_report(r: dict) -> str:
 
     sf = r.get("safety")
     if sf:
-        L += ["### Safety layer: its share of a replan",
-              "",
-              f"The same random scenes (N={sf['N']}, K={sf['K']}, M={sf['M']}, T={sf['T']}) planned with the layer "
-              f"on and off, alternating call by call; medians.",
-              "",
-              "| B | repeats | layer on [ms] | layer off [ms] | on / off | median per-pair ratio |",
-              "|---:|---:|---:|---:|---:|---:|"]
-        L += [f"| {x['B']} | {x['repeats']} | {x['on_ms']:.2f} | {x['off_ms']:.2f} | {x['ratio']:.3f} "
-              f"| {x['pair_ratio_median']:.3f} |" for x in sf["rows"]]
-        L += [""]
+        L += _paired_table("### Safety layer: its share of a replan",
+                           f"The same random scenes (N={sf['N']}, K={sf['K']}, M={sf['M']}, T={sf['T']}) planned "
+                           f"with the layer on and off, alternating call by call; medians.",
+                           ("layer on", "layer off", "on / off"), sf["rows"], ("on_ms", "off_ms"))
 
     bk = r.get("backends")
     if bk and "skipped" in bk:
         L += ["### Backends: native against torch", "", f"Skipped: {bk['skipped']}.", ""]
     elif bk:
-        L += ["### Backends: native against torch",
-              "",
-              f"The same random scenes (N={bk['N']}, K={bk['K']}, M={bk['M']}, T={bk['T']}) planned with "
-              f"`planner.backend` native ({'the whole solve in one C++ call' if bk['native_solve'] else 'native kernels in the torch solve'}) "
-              f"and torch (autograd), alternating call by call; medians.",
-              "",
-              "| B | repeats | native [ms] | torch [ms] | native / torch | median per-pair ratio |",
-              "|---:|---:|---:|---:|---:|---:|"]
-        L += [f"| {x['B']} | {x['repeats']} | {x['native_ms']:.2f} | {x['torch_ms']:.2f} | {x['ratio']:.3f} "
-              f"| {x['pair_ratio_median']:.3f} |" for x in bk["rows"]]
-        L += [""]
+        how = "the whole solve in one C++ call" if bk["native_solve"] else "native kernels in the torch solve"
+        L += _paired_table("### Backends: native against torch",
+                           f"The same random scenes (N={bk['N']}, K={bk['K']}, M={bk['M']}, T={bk['T']}) planned "
+                           f"with `planner.backend` native ({how}) and torch (autograd), alternating call by call; "
+                           f"medians.", ("native", "torch", "native / torch"), bk["rows"], ("native_ms", "torch_ms"))
 
     L += ["### Throughput and peak memory",
           "",
