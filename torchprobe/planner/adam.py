@@ -259,8 +259,7 @@ class Planner:
         idx = torch.nonzero(unsafe).flatten()
         p = scene.prediction
         esc = escape_plan(scene.state0[idx], GaussianMixture(p.means[idx], p.covs[idx], p.probs[idx], p.mask[idx]),
-                          cfg.safety, fallback_accels(decel, brake, cfg.accel_bounds[1]), brake, scene.cfg.dt,
-                          native=resolve(cfg.backend, states.device))
+                          cfg.safety, fallback_accels(decel, brake, cfg.accel_bounds[1]), brake, scene.cfg.dt)
         controls, states, ok, margin = controls.clone(), states.clone(), ok.clone(), margin.clone()
         controls[idx], states[idx], ok[idx], margin[idx] = esc.controls, esc.states, esc.ok, esc.margin
         return controls, states, unsafe, ok, margin

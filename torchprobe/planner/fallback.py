@@ -57,7 +57,7 @@ class Escape:
 
 
 def escape_plan(state0: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, accels: tuple[float, ...],
-                brake: float, dt: float, native: bool = False) -> Escape:
+                brake: float, dt: float) -> Escape:
     """Straight ahead at one of ``accels`` (:func:`fallback_accels`), per scene by the final
     check (:func:`check_plans`): the first that passes it; else the first that keeps the
     ego's body out of every guarded mode along the horizon and fails only the terminal
@@ -65,8 +65,8 @@ def escape_plan(state0: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
     else the one whose first contact comes latest, the braking bound ``accels[2]`` first
     among equals. Braking alone is no escape from a follower close behind, nor standing
     still in the path of a crossing car. state0 (B, 4), prediction (B, N, K, T, ·); brake
-    [m/s²] the braking bound. ``native`` is accepted for symmetry: the contact times come
-    from the torch check, and the fallback runs only where no solved plan passed."""
+    [m/s²] the braking bound. The torch check (the native one has no contact times): the
+    fallback runs only where no solved plan passed."""
     T = prediction.means.shape[-2]
     B = state0.shape[0]
     bodies = agent_bodies(prediction.means, cfg, dt)
@@ -75,7 +75,7 @@ def escape_plan(state0: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
         u, x = constant_plan(state0, T, dt, a)
         us.append(u)
         xs.append(x)
-        res.append(check_plans(x, prediction, cfg, brake, dt, bodies, native=False))
+        res.append(check_plans(x, prediction, cfg, brake, dt, bodies))
     ok = torch.stack([r.ok for r in res])  # (A, B)
     clear = torch.stack([r.footprint_ok for r in res])
     first_hit = torch.stack([r.first_hit for r in res])
