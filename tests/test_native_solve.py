@@ -145,7 +145,6 @@ def test_batched_equals_one_scene_at_a_time():
         p = s.prediction
         one = planner.plan(EgoState(s.ego.state[b:b + 1]), s.reference[b:b + 1],
                            GaussianMixture(p.means[b:b + 1], p.covs[b:b + 1], p.probs[b:b + 1], p.mask[b:b + 1]),
-                           s.belief.take(torch.tensor([b])) if hasattr(s.belief, "take") else
                            type(s.belief)(s.belief.particles[b:b + 1], s.belief.log_weights[b:b + 1]),
                            type(s.agents)(s.agents.speed[b:b + 1], s.agents.path[b:b + 1]))
         assert torch.allclose(one.controls[0], r.controls[b], rtol=0, atol=1e-12)

@@ -37,23 +37,30 @@ class FootprintTerm(CostTerm):
                                  guarded, bodies.at, bodies.velocity, offsets, steps, consts, native=native)
 
     def _static(self, ev: Evaluation) -> tuple:
-        s, c = ev.scene, self.cfg
+        s = ev.scene
         p = s.prediction
-        bodies = ev.aux.get("safety_bodies")
-        if bodies is None:
-            bodies = agent_bodies(p.means, c, s.cfg.dt)
-        guarded = guarded_modes(p.probs, s.mask, c.prob_floor)  # (B, N, K)
-        offsets = circle_offsets(c.circles, c.length, ev.states.dtype, ev.states.device)
-        # centres farther apart than this cannot cost anything: the kernel screens them out
-        reach = 2.0 * float(offsets.abs().max()) + 2.0 * cover_radius(c) + c.clearance
-        screen2 = torch.where(guarded[..., None], (reach + bodies.extra) ** 2, torch.full_like(bodies.extra, -1.0))
-        steps = RSS_STEPS if c.terminal and p.means.shape[1] > 0 else ()
-        # steps from which a follower's mode is no longer guarded (0-based into t = 1..T)
-        first_free = first_free_step(c, s.cfg.dt, ev.states.shape[1] - 1)
-        consts = (2.0 * cover_radius(c), c.clearance, c.width + c.lateral_margin, c.length, self.brake,
-                  c.leader_brake, s.cfg.dt, first_free, FOLLOWER_COS)
-        native = resolve(self.backend, ev.states.device)
-        return bodies, guarded.to(ev.states.dtype), screen2, offsets, steps, consts, native
+        static = footprint_static(p.means, p.probs, s.mask, self.cfg, self.brake, s.cfg.dt, ev.aux.get("safety_bodies"))
+        return (*static, resolve(self.backend, ev.states.device))
+
+
+def footprint_static(means, probs, mask, cfg: SafetyConfig, brake: float, dt: float, bodies=None) -> tuple:
+    """The footprint term's plan-independent inputs (once per solve): bodies
+    (:class:`~torchprobe.safety.layer.AgentBodies`), guarded (B, N, K) float, screen2
+    (B, N, K, T), offsets (C,), the RSS steps and the kernel's constants (the
+    :class:`~torchprobe.fused.FootprintBarrier` order). means (B, N, K, T, 2)."""
+    if bodies is None:
+        bodies = agent_bodies(means, cfg, dt)
+    guarded = guarded_modes(probs, mask, cfg.prob_floor)  # (B, N, K)
+    offsets = circle_offsets(cfg.circles, cfg.length, means.dtype, means.device)
+    # centres farther apart than this cannot cost anything: the kernel screens them out
+    reach = 2.0 * float(offsets.abs().max()) + 2.0 * cover_radius(cfg) + cfg.clearance
+    screen2 = torch.where(guarded[..., None], (reach + bodies.extra) ** 2, torch.full_like(bodies.extra, -1.0))
+    steps = RSS_STEPS if cfg.terminal and means.shape[1] > 0 else ()
+    # steps from which a follower's mode is no longer guarded (0-based into t = 1..T)
+    first_free = first_free_step(cfg, dt, means.shape[-2])
+    consts = (2.0 * cover_radius(cfg), cfg.clearance, cfg.width + cfg.lateral_margin, cfg.length, brake,
+              cfg.leader_brake, dt, first_free, FOLLOWER_COS)
+    return bodies, guarded.to(means.dtype), screen2, offsets, steps, consts
 
 
 def footprint_cost(states, bodies, guarded, cfg: SafetyConfig, brake: float, dt: float):

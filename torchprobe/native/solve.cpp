@@ -50,12 +50,12 @@ struct Problem {
 // Per-thread scratch for one row's evaluation.
 template <typename scalar_t>
 struct Work {
-  std::vector<scalar_t> u, x, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, ell, gk, gd, lam;
+  std::vector<scalar_t> u, x, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, scratch, gk, gd;
   std::vector<char> clamp;
   Work(const Problem<scalar_t>& p)
       : u(p.T * 2), x((p.T + 1) * 4), G(p.T * 4), Gu(p.T * 2), gpos(p.T * 2), gfoot(p.T * 4),
-        risk(p.N * p.K * p.T), riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M), qq(p.K * p.M), ell(3 * p.M + 1),
-        gk(p.K), gd(p.K), lam(4), clamp(p.T) {}
+        risk(p.N * p.K * p.T), riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M), qq(p.K * p.M), scratch(3 * p.M),
+        gk(p.K), gd(p.K), clamp(p.T) {}
 };
 
 // f(z) of row `row` and its gradient with respect to z (T, 2) into gz; returns f.
@@ -160,10 +160,10 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       }
       torchprobe_native::kl_agent<scalar_t>(w.dist.data(), p.logits + sn * K * M, p.phi + sn * M,
                                             p.log_weights + sn * M, p.weights + sn * M, p.Ssum + sn * K, p.Cbar[sn], K,
-                                            M, w.kl.data(), w.pi.data(), w.qq.data(), w.ell.data());
+                                            M, w.kl.data(), w.pi.data(), w.qq.data(), w.scratch.data());
       for (int64_t k = 0; k < K; ++k) f += w.gk[k] * w.kl[k];
       torchprobe_native::kl_agent_backward<scalar_t>(w.gk.data(), w.pi.data(), w.qq.data(), p.phi + sn * M,
-                                                     p.weights + sn * M, p.Cbar[sn], K, M, w.gd.data(), w.ell.data());
+                                                     p.weights + sn * M, p.Cbar[sn], K, M, w.gd.data(), w.scratch.data());
       for (int64_t k = 0; k < K; ++k) {  // d dist_k / d ego_t = sech^2(d / d_max) (ego - mu) / d
         if (w.gd[k] == 0) continue;
         for (int64_t t = 0; t < T; ++t) {

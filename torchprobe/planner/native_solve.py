@@ -17,8 +17,7 @@ import torch
 
 from ..config import PlannerConfig
 from ..native import resolve
-from ..safety.layer import FOLLOWER_COS, RSS_STEPS, agent_bodies, cover_radius, first_free_step, guarded_modes
-from ..chance import circle_offsets
+from ..costs.footprint import footprint_static
 from ..scene import PreparedScene
 from .squash import centre_half, unsquash
 
@@ -60,7 +59,7 @@ def _arguments(cfg: PlannerConfig, scene: PreparedScene, rows: PreparedScene, u0
     oc = rows.cfg
     R, T = u0.shape[:2]
     per = R // scene.batch_size
-    dtype, device = u0.dtype, u0.device
+    device = u0.device
     p = scene.prediction
     info = oc.alpha3 > 0
     if info and scene.static_logits is None:
@@ -71,19 +70,13 @@ def _arguments(cfg: PlannerConfig, scene: PreparedScene, rows: PreparedScene, u0
     foot_consts: list[float] = []
     first_free = T
     if cfg.safety.enabled:
-        c = cfg.safety
-        bodies = agent_bodies(p.means, c, oc.dt)
-        guarded = guarded_modes(p.probs, scene.mask, c.prob_floor)
-        offsets = circle_offsets(c.circles, c.length, dtype, device)
-        # centres farther apart than this cannot cost anything (costs/footprint.py)
-        reach = 2.0 * float(offsets.abs().max()) + 2.0 * cover_radius(c) + c.clearance
-        screen2 = torch.where(guarded[..., None], (reach + bodies.extra) ** 2, torch.full_like(bodies.extra, -1.0))
-        steps = list(RSS_STEPS) if c.terminal and p.means.shape[1] > 0 else []
-        first_free = first_free_step(c, oc.dt, T)
-        foot_consts = [2.0 * cover_radius(c), c.clearance, c.width + c.lateral_margin, c.length,
-                       -cfg.accel_bounds[0], c.leader_brake, oc.dt, FOLLOWER_COS]
-        foot_args = [bodies.middle, bodies.tangent, screen2, bodies.extra, guarded.to(dtype), bodies.at,
-                     bodies.velocity, offsets]
+        bodies, guarded, screen2, offsets, rss, fc = footprint_static(p.means, p.probs, scene.mask, cfg.safety,
+                                                                      -cfg.accel_bounds[0], oc.dt)
+        steps = list(rss)
+        # the native kernels take the constants without first_free (fused.FootprintBarrier's order)
+        foot_consts, first_free = [*fc[:7], fc[8]], fc[7]
+        foot_args = [bodies.middle, bodies.tangent, screen2, bodies.extra, guarded, bodies.at, bodies.velocity,
+                     offsets]
         # what the final check and the final evaluation read, per row
         aux["safety_bodies"] = bodies.rows(torch.arange(R, device=device) // per)
     if info:
