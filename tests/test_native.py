@@ -124,6 +124,37 @@ def test_native_check_equals_the_torch_check(seed):
     assert seen == {("footprint", True), ("footprint", False), ("terminal", True), ("terminal", False)}
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_native_bodies_equal_the_torch_bodies(dtype):
+    from torchprobe.config import SafetyConfig
+    from torchprobe.safety.layer import agent_bodies
+
+    assert native.resolve("native")
+    g = torch.Generator().manual_seed(7)
+    means = torch.cumsum(torch.randn(5, 4, 3, 25, 2, generator=g, dtype=torch.float64), dim=3)
+    # standing stretches: at the start, in the middle, at the end, throughout (one mode,
+    # then every mode of an agent: its heading unknown), and sub-threshold creeping
+    means[0, 0, 0, :6] = means[0, 0, 0, 6]
+    means[0, 0, 1, 8:14] = means[0, 0, 1, 8]
+    means[0, 0, 2, 20:] = means[0, 0, 2, 20]
+    means[1, 1, 0] = means[1, 1, 0, :1]
+    means[2, 2] = means[2, 2, :, :1]
+    means[3, 3, 1] = means[3, 3, 1, :1] + 0.005 * torch.arange(25, dtype=torch.float64)[:, None]
+    means = means.to(dtype)
+    tol = dict(rtol=0, atol=1e-5 if dtype == torch.float32 else 1e-12)
+    for m in (means, means[:, :, :, :1], means[:, :0]):  # also one step, and no agents
+        a, b = agent_bodies(m, SafetyConfig(), 0.1, native=True), agent_bodies(m, SafetyConfig(), 0.1)
+        assert torch.equal(a.known, b.known)
+        for name in ("tangent", "middle", "extra", "velocity", "at", "offsets"):
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.dtype == y.dtype and x.shape == y.shape and torch.allclose(x, y, **tol), name
+        # the same angle (atan2's branch cut may land on either side at -0.0)
+        assert torch.allclose(torch.cos(a.heading - b.heading), torch.ones_like(a.heading), **tol)
+    full = agent_bodies(means, SafetyConfig(), 0.1)
+    # the cases cover all three outcomes: own heading, a sibling's, unknown
+    assert not bool(full.known[2, 2].any()) and bool(full.known[1, 1].all()) and bool(full.known.all(-1).sum() > 50)
+
+
 @pytest.mark.parametrize("dtype, ulps", [(torch.float32, 2), (torch.float64, 2)])
 def test_fast_exp_and_log_within_ulps_of_the_library(dtype, ulps):
     # the kernels' vectorisable exp and log (native/rows.h) against torch's, over their range

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import torch
 
-from ..chance import circle_offsets
 from ..config import SafetyConfig
 from ..fused import footprint_barrier
 from ..native import resolve
@@ -39,19 +38,23 @@ class FootprintTerm(CostTerm):
     def _static(self, ev: Evaluation) -> tuple:
         s = ev.scene
         p = s.prediction
-        static = footprint_static(p.means, p.probs, s.mask, self.cfg, self.brake, s.cfg.dt, ev.aux.get("safety_bodies"))
-        return (*static, resolve(self.backend, ev.states.device))
+        native = resolve(self.backend, ev.states.device)
+        static = footprint_static(p.means, p.probs, s.mask, self.cfg, self.brake, s.cfg.dt, ev.aux.get("safety_bodies"),
+                                  native)
+        return (*static, native)
 
 
-def footprint_static(means, probs, mask, cfg: SafetyConfig, brake: float, dt: float, bodies=None) -> tuple:
+def footprint_static(means, probs, mask, cfg: SafetyConfig, brake: float, dt: float, bodies=None,
+                     native: bool = False) -> tuple:
     """The footprint term's plan-independent inputs (once per solve): bodies
     (:class:`~torchprobe.safety.layer.AgentBodies`), guarded (B, N, K) float, screen2
     (B, N, K, T), offsets (C,), the RSS steps and the kernel's constants (the
-    :class:`~torchprobe.fused.FootprintBarrier` order). means (B, N, K, T, 2)."""
+    :class:`~torchprobe.fused.FootprintBarrier` order). means (B, N, K, T, 2);
+    ``native``: the bodies (where not given) by the C++ kernel."""
     if bodies is None:
-        bodies = agent_bodies(means, cfg, dt)
+        bodies = agent_bodies(means, cfg, dt, native)
     guarded = guarded_modes(probs, mask, cfg.prob_floor)  # (B, N, K)
-    offsets = circle_offsets(cfg.circles, cfg.length, means.dtype, means.device)
+    offsets = bodies.offsets
     # centres farther apart than this cannot cost anything: the kernel screens them out
     reach = 2.0 * float(offsets.abs().max()) + 2.0 * cover_radius(cfg) + cfg.clearance
     screen2 = torch.where(guarded[..., None], (reach + bodies.extra) ** 2, torch.full_like(bodies.extra, -1.0))

@@ -21,7 +21,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Optional
 
-_SOURCES = tuple(Path(__file__).with_name(f) for f in ("footprint.cpp", "objective.cpp", "check.cpp", "solve.cpp"))
+_SOURCES = tuple(Path(__file__).with_name(f) for f in ("footprint.cpp", "objective.cpp", "check.cpp", "solve.cpp", "bodies.cpp"))
 #: headers the sources include: their digest is a build flag, so that torch's extension
 #: cache (which hashes the sources and flags only) rebuilds when a header changes
 _HEADERS = tuple(Path(__file__).with_name(f) for f in ("rows.h",))

@@ -19,7 +19,7 @@ from ..costs.chance import ChanceTerm
 from ..costs.footprint import FootprintTerm
 from ..native import resolve
 from ..objective import Objective
-from ..safety.layer import agent_bodies, check_plans
+from ..safety.layer import agent_bodies, check_bodies, guarded_modes
 from ..scene import PreparedScene, prepare_scene, repeat_scene, with_reference
 from ..types import AgentReference, EgoState, GaussianMixture, ParticleBelief
 from .fallback import braking_plan, escape_plan, fallback_accels
@@ -225,11 +225,15 @@ class Planner:
         cfg, dt = self.cfg, rows.cfg.dt
         R = score.shape[0]
         per = R // B
+        p = rows.prediction
         bodies = aux.get("safety_bodies")
+        if bodies is None:
+            bodies = agent_bodies(p.means, cfg.safety, dt, resolve(cfg.backend, score.device))
+        static = aux.get("safety_static")  # the footprint term's, where it ran
+        guarded = static[1] > 0 if static is not None else guarded_modes(p.probs, p.mask, cfg.safety.prob_floor)
         ok = torch.zeros(R, dtype=torch.bool, device=score.device)
         margin = torch.full((R,), math.inf, dtype=score.dtype, device=score.device)
         checked = torch.zeros_like(ok)
-        p = rows.prediction
         for first in (True, False):
             best = torch.arange(B, device=score.device) * per + score.view(B, per).argmin(1)
             if first:
@@ -240,10 +244,11 @@ class Planner:
                 idx = torch.nonzero(redo.flatten() & ~checked).flatten()
             if idx.numel() == 0:
                 break
-            res = check_plans(states[idx], GaussianMixture(p.means[idx], p.covs[idx], p.probs[idx], p.mask[idx]),
-                              cfg.safety, -cfg.accel_bounds[0], dt, None if bodies is None else bodies.rows(idx),
-                              native=resolve(cfg.backend, states.device))
+            res = check_bodies(states[idx], bodies.rows(idx), guarded[idx], cfg.safety, -cfg.accel_bounds[0], dt,
+                               native=resolve(cfg.backend, states.device))
             checked[idx], ok[idx], margin[idx] = True, res.ok, res.min_margin
+            if first and bool(res.ok.all()):  # every scene's best row passed: no second pass
+                break
             score = torch.where(checked & ~ok, torch.full_like(score, math.inf), score)
         rejected = (checked & ~ok).view(B, per).sum(1)
         return score, ok, margin, rejected
@@ -326,7 +331,8 @@ class Planner:
         iters = torch.zeros(R, dtype=torch.long, device=z.device)
         aux: dict = {}
         if cfg.safety.enabled:  # the agents' bodies do not depend on the plan: once per solve
-            aux["safety_bodies"] = agent_bodies(rows.prediction.means, cfg.safety, rows.cfg.dt)
+            aux["safety_bodies"] = agent_bodies(rows.prediction.means, cfg.safety, rows.cfg.dt,
+                                                resolve(cfg.backend, z.device))
         chance = cfg.name == "cc_mpc"
         if chance:  # what the chance constraints read of the agents does not depend on the plan: once per solve
             from ..chance import agent_circles, covariance_entries

@@ -71,14 +71,16 @@ def _arguments(cfg: PlannerConfig, scene: PreparedScene, rows: PreparedScene, u0
     first_free = T
     if cfg.safety.enabled:
         bodies, guarded, screen2, offsets, rss, fc = footprint_static(p.means, p.probs, scene.mask, cfg.safety,
-                                                                      -cfg.accel_bounds[0], oc.dt)
+                                                                      -cfg.accel_bounds[0], oc.dt, native=True)
         steps = list(rss)
         # the native kernels take the constants without first_free (fused.FootprintBarrier's order)
         foot_consts, first_free = [*fc[:7], fc[8]], fc[7]
         foot_args = [bodies.middle, bodies.tangent, screen2, bodies.extra, guarded, bodies.at, bodies.velocity,
                      offsets]
-        # what the final check and the final evaluation read, per row
-        aux["safety_bodies"] = bodies.rows(torch.arange(R, device=device) // per)
+        # what the final check and the final evaluation (FootprintTerm's cache) read, per row
+        scene_of = torch.arange(R, device=device) // per
+        aux["safety_bodies"] = bodies.rows(scene_of)
+        aux["safety_static"] = (aux["safety_bodies"], guarded[scene_of], screen2[scene_of], offsets, rss, fc, True)
     if info:
         S_k, Cbar, phi = scene.info_static
         info_args = [scene.static_logits, phi, scene.log_weights, S_k, Cbar]

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 
@@ -56,7 +57,6 @@ class AgentBodies:
     """The agents' bodies along their mode paths (plan-independent: once per solve).
 
     Fields:
-        centres: (C, 2, B, N, K, T) cover circle centres (x and y planes per circle).
         heading: (B, N, K, T) [rad] path tangents (0 where unknown).
         known: (B, N, K, T) bool, the heading is known (the mode or a sibling moves).
         extra: (B, N, K, T) [m] what the cover's radius grows by where the heading
@@ -65,9 +65,9 @@ class AgentBodies:
             ``RSS_STEPS``; at: (B, N, K, 2, 2) its positions there.
         middle, tangent: (2, B, N, K, T) the mode's position and unit heading (0 where
             unknown) as x and y planes (what the fused kernel screens and packs).
+        offsets: (C,) [m] the cover circles' offsets along the heading.
     """
 
-    centres: Tensor
     heading: Tensor
     known: Tensor
     extra: Tensor
@@ -75,12 +75,22 @@ class AgentBodies:
     at: Tensor
     middle: Tensor
     tangent: Tensor
+    offsets: Tensor
+
+    @cached_property
+    def centres(self) -> Tensor:
+        """(C, 2, B, N, K, T) cover circle centres, x and y a contiguous plane per circle
+        (the torch margins' inner loop; the native kernels place the circles themselves)."""
+        return (self.middle[None] + self.offsets[:, None, None, None, None, None] * self.tangent[None]).contiguous()
 
     def rows(self, idx: Tensor) -> "AgentBodies":
         """The bodies of plans ``idx`` (a (P,) index into B)."""
-        return AgentBodies(self.centres[:, :, idx], self.heading[idx], self.known[idx], self.extra[idx],
-                           self.velocity[idx], self.at[idx], self.middle[:, idx], self.tangent[:, idx])
+        return AgentBodies(self.heading[idx], self.known[idx], self.extra[idx], self.velocity[idx], self.at[idx],
+                           self.middle[:, idx], self.tangent[:, idx], self.offsets)
 
+
+#: [m] a path step shorter than this is standing (its heading is taken from elsewhere)
+PATH_MIN_STEP = 0.02
 
 #: Horizon steps (0-based into t = 1..T) where the RSS distance must hold: the first,
 #: where the prediction is closest to the truth (so a leader that brakes harder than
@@ -88,23 +98,27 @@ class AgentBodies:
 RSS_STEPS = (0, -1)
 
 
-def agent_bodies(means: Tensor, cfg: SafetyConfig, dt: float) -> AgentBodies:
-    """:class:`AgentBodies` of mode paths ``means (B, N, K, T, 2)``."""
-    tangent, known = path_headings(means)
+def agent_bodies(means: Tensor, cfg: SafetyConfig, dt: float, native: bool = False) -> AgentBodies:
+    """:class:`AgentBodies` of mode paths ``means (B, N, K, T, 2)``. ``native``: in one
+    C++ call (:mod:`torchprobe.native`, loaded); this torch code is its reference."""
     off = circle_offsets(cfg.circles, cfg.length, means.dtype, means.device)
-    # (C, 2, B, N, K, T): each circle's x and y a contiguous plane for the inner loop
-    centres = (means[None] + off[:, None, None, None, None, None] * tangent[None]).movedim(-1, 1).contiguous()
-    heading = torch.atan2(tangent[..., 1], tangent[..., 0])
-    extra = torch.where(known, 0.0, body_radius(cfg) - cover_radius(cfg)).to(means.dtype)
-    # velocities at the steps the RSS margins are taken (RSS_STEPS), by differences
+    extra_unknown = body_radius(cfg) - cover_radius(cfg)
     idx = [t for t in RSS_STEPS if t < means.shape[-2]]
+    if native:
+        tangent, middle, heading, known, extra, velocity, at = torch.ops.torchprobe.agent_bodies(
+            means, PATH_MIN_STEP, extra_unknown, idx, float(dt))
+        return AgentBodies(heading, known, extra, velocity, at, middle, tangent, off)
+    tangent, known = path_headings(means, PATH_MIN_STEP)
+    heading = torch.atan2(tangent[..., 1], tangent[..., 0])
+    extra = torch.full_like(heading, extra_unknown).masked_fill(known, 0.0)  # in the paths' dtype
+    # velocities at the steps the RSS margins are taken (RSS_STEPS), by differences
     if means.shape[-2] > 1:
         step = torch.cat([means[..., 1:2, :] - means[..., 0:1, :], means[..., 1:, :] - means[..., :-1, :]], -2)
         velocity = step[..., idx, :] / dt
     else:
         velocity = torch.zeros_like(means[..., idx, :])
-    return AgentBodies(centres, heading, known, extra, velocity, means[..., idx, :].contiguous(),
-                       means.movedim(-1, 0).contiguous(), tangent.movedim(-1, 0).contiguous())
+    return AgentBodies(heading, known, extra, velocity, means[..., idx, :].contiguous(),
+                       means.movedim(-1, 0).contiguous(), tangent.movedim(-1, 0).contiguous(), off)
 
 
 #: cos of the largest heading difference at which a mode behind the ego counts as a follower
@@ -221,19 +235,29 @@ def check_plans(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
     ``cfg.check_margin``) at every step t = 1..T must not overlap, an agent of
     unknown heading being its covering disc (a follower past its response time
     excepted, :func:`follower_entries`); and the terminal condition.
+    ``bodies``: the modes' (:func:`agent_bodies`), where already computed.
     ``native``: in one C++ call (:mod:`torchprobe.native`, loaded); this torch code is
     its reference."""
+    if bodies is None:
+        bodies = agent_bodies(prediction.means, cfg, dt, native)
+    guarded = guarded_modes(prediction.probs, prediction.mask, cfg.prob_floor)
+    return check_bodies(states, bodies, guarded, cfg, brake, dt, native)
+
+
+def check_bodies(states: Tensor, bodies: AgentBodies, guarded: Tensor, cfg: SafetyConfig, brake: float, dt: float,
+                 native: bool = False) -> SafetyCheck:
+    """:func:`check_plans` against the modes' ``bodies`` (B, N, K, T), of which
+    ``guarded`` (B, N, K) bool are guarded (:func:`guarded_modes`)."""
     with torch.no_grad():
-        if bodies is None:
-            bodies = agent_bodies(prediction.means, cfg, dt)
         if native:
-            return _check_native(states, prediction, cfg, brake, dt, bodies)
+            return _check_native(states, guarded, cfg, brake, dt, bodies)
+        means = bodies.middle.movedim(0, -1)  # (B, N, K, T, 2)
         ego = states[:, 1:]  # (B, T, 4)
-        guarded = guarded_modes(prediction.probs, prediction.mask, cfg.prob_floor)[..., None]  # (B, N, K, 1)
+        guarded = guarded[..., None]  # (B, N, K, 1)
         e_pos, e_th = ego[:, None, None, :, :2], ego[:, None, None, :, 2]
         m = cfg.check_margin
-        box_hit = boxes_overlap(e_pos, e_th, prediction.means, bodies.heading, cfg.length, cfg.width, m)
-        disc = box_disc_distance(e_pos, e_th, prediction.means, body_radius(cfg), cfg.length + 2 * m,
+        box_hit = boxes_overlap(e_pos, e_th, means, bodies.heading, cfg.length, cfg.width, m)
+        disc = box_disc_distance(e_pos, e_th, means, body_radius(cfg), cfg.length + 2 * m,
                                  cfg.width + 2 * m)
         hit = torch.where(bodies.known, box_hit, disc <= 0) & ~follower_entries(ego, bodies, cfg, dt)
         hit_t = (hit & guarded).flatten(1, 2).any(1)  # (B, T)
@@ -247,7 +271,7 @@ def check_plans(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
         gap = torch.where(hit, torch.zeros_like(gap), gap)
         gap = torch.where(guarded, gap, torch.full_like(gap, math.inf))
         min_margin = gap.flatten(1).amin(1) if gap[0].numel() else states.new_full((states.shape[0],), math.inf)
-        if cfg.terminal and prediction.means.shape[1] > 0:
+        if cfg.terminal and means.shape[1] > 0:
             g_t, ahead = rss_margins(ego[:, list(RSS_STEPS)], bodies.at, bodies.velocity, cfg, brake, dt)
             terminal_ok = ~((g_t < 0) & ahead & guarded).flatten(1).any(1)
         else:
@@ -256,17 +280,15 @@ def check_plans(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
                            min_margin=min_margin, first_hit=first_hit)
 
 
-def _check_native(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, brake: float, dt: float,
+def _check_native(states: Tensor, guarded: Tensor, cfg: SafetyConfig, brake: float, dt: float,
                   bodies: AgentBodies) -> SafetyCheck:
     ego = states[:, 1:]
     T = ego.shape[1]
-    guarded = guarded_modes(prediction.probs, prediction.mask, cfg.prob_floor)
-    steps = list(RSS_STEPS) if cfg.terminal and prediction.means.shape[1] > 0 else []
+    steps = list(RSS_STEPS) if cfg.terminal and bodies.heading.shape[1] > 0 else []
     consts = [cfg.length, cfg.width, cfg.check_margin, body_radius(cfg), 2.0 * cover_radius(cfg),
               cfg.width + cfg.lateral_margin, float(brake), cfg.leader_brake, float(dt), FOLLOWER_COS]
     footprint_ok, terminal_ok, margin = torch.ops.torchprobe.check_plans(
         ego, bodies.middle, bodies.tangent, bodies.heading, bodies.known, bodies.extra, guarded, bodies.at,
-        bodies.velocity, circle_offsets(cfg.circles, cfg.length, ego.dtype, ego.device), steps, consts,
-        first_free_step(cfg, dt, T))
+        bodies.velocity, bodies.offsets.to(ego.dtype), steps, consts, first_free_step(cfg, dt, T))
     return SafetyCheck(ok=footprint_ok & terminal_ok, footprint_ok=footprint_ok, terminal_ok=terminal_ok,
                        min_margin=margin)
