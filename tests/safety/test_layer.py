@@ -164,6 +164,21 @@ def test_batched_equals_one_scene_at_a_time():
         assert int(one.diagnostics.safety_rejected[0]) == int(r.diagnostics.safety_rejected[b])
 
 
+def test_every_row_is_checked_and_a_candidate_whose_rows_all_fail_is_never_chosen():
+    from torchprobe.synthetic import straight_reference
+
+    # a car standing 22 m ahead; a footprint term too weak to shape the solve: the
+    # candidate that drives on at 8 m/s fails the check in every guess, the one that stops does not
+    s = lane_scene([(22.0, 0.0, 0.0)], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.0, 8.0))
+    ref = torch.stack([straight_reference(s.ego.state, 25, 0.1, v, 0.0) for v in (8.0, 0.0)], 1)
+    cfg = PlannerConfig(name="no_probing", iterations=10, safety=SafetyConfig(weight=1e-6))
+    d = Planner(cfg).plan(s.ego, ref, s.prediction).diagnostics
+    G = len(cfg.guesses)
+    assert math.isinf(float(d.candidate_scores[0, 0])) and math.isfinite(float(d.candidate_scores[0, 1]))
+    assert int(d.chosen[0]) // G == 1 and G <= int(d.safety_rejected[0]) < 2 * G
+    assert bool(d.safety_ok[0]) and not bool(d.safety_intervened[0])
+
+
 def test_fallback_brakes_within_the_bounds_and_layer_off_changes_nothing_else():
     # a car predicted to drive into the ego from behind: no plan passes, the fallback brakes at most at the bound
     s = lane_scene([(-6.0, 0.0, 25.0)], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.0, 5.0))

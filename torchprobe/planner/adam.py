@@ -53,8 +53,8 @@ class PlanDiagnostics:
             or where none of its guesses passes the safety check).
         safety_intervened: (B,) bool, no solved plan passed the safety check and the
             braking fallback was returned instead.
-        safety_rejected: (B,) how many of the scene's solved rows the check set aside (it
-            checks each scene's best row first, the others only where that one fails).
+        safety_rejected: (B,) how many of the scene's solved rows (candidates x guesses)
+            failed the check.
         safety_ok: (B,) bool, the returned plan passes the check (True with the layer off).
         safety_margin: (B,) [m] smallest cover-to-cover margin of the returned plan to a
             guarded mode (inf where none, or with the layer off).
@@ -217,41 +217,20 @@ class Planner:
             safety_margin=margin))
 
     def _safe_scores(self, score: Tensor, states: Tensor, rows: PreparedScene, aux: dict, B: int):
-        """The final check, lazily: first each scene's best row; where that fails, all
-        its other rows. Returns the scores with failing rows set to inf, and per row
-        ok (R,), margin (R,) (rows never checked: ok False, margin inf; they are
-        never chosen, as a checked row of the same scene scored better) and per
-        scene the number of rows that failed (B,)."""
+        """The final check of every row, in one call. Returns the scores with the failing
+        rows set to inf, ok (R,), margin (R,) and per scene the number of rows that
+        failed (B,)."""
         cfg, dt = self.cfg, rows.cfg.dt
-        R = score.shape[0]
-        per = R // B
         p = rows.prediction
+        native = resolve(cfg.backend, states.device)
         bodies = aux.get("safety_bodies")
         if bodies is None:
-            bodies = agent_bodies(p.means, cfg.safety, dt, resolve(cfg.backend, score.device))
+            bodies = agent_bodies(p.means, cfg.safety, dt, native)
         static = aux.get("safety_static")  # the footprint term's, where it ran
         guarded = static[1] > 0 if static is not None else guarded_modes(p.probs, p.mask, cfg.safety.prob_floor)
-        ok = torch.zeros(R, dtype=torch.bool, device=score.device)
-        margin = torch.full((R,), math.inf, dtype=score.dtype, device=score.device)
-        checked = torch.zeros_like(ok)
-        for first in (True, False):
-            best = torch.arange(B, device=score.device) * per + score.view(B, per).argmin(1)
-            if first:
-                idx = best
-            else:  # every unchecked row of the scenes whose best row failed
-                redo = torch.zeros(B, per, dtype=torch.bool, device=score.device)
-                redo[~ok[best] & torch.isfinite(score[best])] = True
-                idx = torch.nonzero(redo.flatten() & ~checked).flatten()
-            if idx.numel() == 0:
-                break
-            res = check_bodies(states[idx], bodies.rows(idx), guarded[idx], cfg.safety, -cfg.accel_bounds[0], dt,
-                               native=resolve(cfg.backend, states.device))
-            checked[idx], ok[idx], margin[idx] = True, res.ok, res.min_margin
-            if first and bool(res.ok.all()):  # every scene's best row passed: no second pass
-                break
-            score = torch.where(checked & ~ok, torch.full_like(score, math.inf), score)
-        rejected = (checked & ~ok).view(B, per).sum(1)
-        return score, ok, margin, rejected
+        res = check_bodies(states, bodies, guarded, cfg.safety, -cfg.accel_bounds[0], dt, native)
+        failed = ~res.ok
+        return score.masked_fill(failed, math.inf), res.ok, res.min_margin, failed.view(B, -1).sum(1)
 
     def _safety_fallback(self, scene: PreparedScene, controls: Tensor, states: Tensor, unsafe: Tensor,
                          ok: Tensor, margin: Tensor, decel: float, brake: float):
