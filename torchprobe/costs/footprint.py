@@ -56,8 +56,9 @@ def footprint_static(means, probs, mask, cfg: SafetyConfig, brake: float, dt: fl
     guarded = guarded_modes(probs, mask, cfg.prob_floor)  # (B, N, K)
     offsets = bodies.offsets
     # centres farther apart than this cannot cost anything: the kernel screens them out
-    reach = 2.0 * float(offsets.abs().max()) + 2.0 * cover_radius(cfg) + cfg.clearance
-    screen2 = torch.where(guarded[..., None], (reach + bodies.extra) ** 2, torch.full_like(bodies.extra, -1.0))
+    # (the outermost circle's offset in closed form: no tensor reduction for a constant)
+    reach = cfg.length * (1.0 - 1.0 / cfg.circles) + 2.0 * cover_radius(cfg) + cfg.clearance
+    screen2 = torch.where(guarded[..., None], (reach + bodies.extra) ** 2, -1.0)
     steps = RSS_STEPS if cfg.terminal and means.shape[1] > 0 else ()
     # steps from which a follower's mode is no longer guarded (0-based into t = 1..T)
     first_free = first_free_step(cfg, dt, means.shape[-2])
