@@ -52,7 +52,7 @@ class PlanDiagnostics:
             guess's objective + selection cost + feasibility penalty; inf where non-finite,
             or where none of its guesses passes the safety check).
         safety_intervened: (B,) bool, no solved plan passed the safety check and the
-            braking fallback was returned instead.
+            fallback's escape (:func:`~torchprobe.planner.escape_plan`) was returned instead.
         safety_rejected: (B,) how many of the scene's solved rows (candidates x guesses)
             failed the check.
         safety_ok: (B,) bool, the returned plan passes the check (True with the layer off).
