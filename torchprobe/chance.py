@@ -40,7 +40,11 @@ def _fill_nearest(tangent: Tensor, known: Tensor) -> tuple[Tensor, Tensor]:
     return filled, known.any(-1, keepdim=True).expand_as(known)
 
 
-def path_headings(means: Tensor, min_step: float = 0.02) -> tuple[Tensor, Tensor]:
+#: [m] a path step shorter than this is standing (its heading is taken from elsewhere)
+PATH_MIN_STEP = 0.02
+
+
+def path_headings(means: Tensor, min_step: float = PATH_MIN_STEP) -> tuple[Tensor, Tensor]:
     """Unit tangents of agent mode paths, and where they are known.
 
     means: (B, N, K, T, 2) -> tangent (B, N, K, T, 2), known (B, N, K, T) bool.

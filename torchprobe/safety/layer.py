@@ -29,7 +29,7 @@ from functools import cached_property
 
 import torch
 
-from ..chance import circle_offsets, path_headings
+from ..chance import PATH_MIN_STEP, circle_offsets, path_headings
 from ..config import SafetyConfig
 from ..types import GaussianMixture
 from .geometry import box_disc_distance, boxes_overlap
@@ -89,9 +89,6 @@ class AgentBodies:
                            self.middle[:, idx], self.tangent[:, idx], self.offsets)
 
 
-#: [m] a path step shorter than this is standing (its heading is taken from elsewhere)
-PATH_MIN_STEP = 0.02
-
 #: Horizon steps (0-based into t = 1..T) where the RSS distance must hold: the first,
 #: where the prediction is closest to the truth (so a leader that brakes harder than
 #: predicted is answered at once), and the last (the plan stays recursively feasible).
@@ -150,7 +147,7 @@ def follower_entries(ego_states: Tensor, bodies: AgentBodies, cfg: SafetyConfig,
 def footprint_margins(ego_states: Tensor, bodies: AgentBodies, cfg: SafetyConfig) -> Tensor:
     """Cover-to-cover margins (B, N, K, T) [m] of ego states ``(B, T, 4)`` (t = 1..T)."""
     pos, th = ego_states[..., :2], ego_states[..., 2]
-    off = circle_offsets(cfg.circles, cfg.length, pos.dtype, pos.device)
+    off = bodies.offsets.to(pos.dtype)
     head = torch.stack([torch.cos(th), torch.sin(th)], -1)  # (B, T, 2)
     d2 = None
     for i in range(cfg.circles):
