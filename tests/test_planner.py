@@ -259,3 +259,52 @@ def test_candidate_cost_ranks_candidates():
                                torch.tensor([[1e6, 0.0]], dtype=sc.dtype))
     with pytest.raises(ValueError, match="candidate_cost"):
         Planner(cfg).plan(s.ego, refs, s.prediction, candidate_cost=torch.zeros(1, 3))
+
+
+def _two_candidates(s):
+    far = s.reference.clone()
+    far[..., 1] += 2.0
+    return torch.stack([s.reference, far], dim=1)  # (B, C=2, T+1, 4)
+
+
+@pytest.mark.parametrize("name", ["probing", "no_probing"])
+def test_candidate_probs_equal_to_the_prediction_change_nothing(name):
+    s = random_scene(2, num_agents=2, num_particles=20, seed=4)
+    refs = _two_candidates(s)
+    cfg = PlannerConfig(name=name, iterations=8, guesses=("warm", "coast"))
+    same = s.prediction.probs[:, None].expand(2, 2, *s.prediction.probs.shape[1:]).contiguous()
+    a = Planner(cfg).plan(s.ego, refs, s.prediction, s.belief, s.agents)
+    b = Planner(cfg).plan(s.ego, refs, s.prediction, s.belief, s.agents, candidate_probs=same)
+    torch.testing.assert_close(b.controls, a.controls, rtol=0, atol=0)
+    torch.testing.assert_close(b.diagnostics.candidate_scores, a.diagnostics.candidate_scores, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("backend", ["auto", "torch"])
+def test_each_candidate_is_solved_with_its_own_probabilities(backend):
+    # batch = loop: the candidates' scores with per-candidate p_k equal those of
+    # separate one-candidate plans, each given that candidate's p_k as the prediction's
+    s = random_scene(2, num_agents=2, num_particles=20, seed=5)
+    refs = _two_candidates(s)
+    g = torch.Generator().manual_seed(0)
+    probs = torch.rand(2, 2, 2, 3, generator=g, dtype=s.prediction.probs.dtype) + 0.05
+    probs = probs / probs.sum(-1, keepdim=True)
+    cfg = PlannerConfig(name="probing", iterations=8, guesses=("warm", "coast"), backend=backend)
+    both = Planner(cfg).plan(s.ego, refs, s.prediction, s.belief, s.agents, candidate_probs=probs)
+    for c in range(2):
+        alone = Planner(cfg).plan(s.ego, refs[:, c], dataclasses.replace(s.prediction, probs=probs[:, c]), s.belief,
+                                  s.agents)
+        torch.testing.assert_close(both.diagnostics.candidate_scores[:, c], alone.diagnostics.candidate_scores[:, 0],
+                                   rtol=1e-5, atol=1e-4)
+    best = both.diagnostics.candidate_scores.argmin(1)
+    assert torch.equal(both.diagnostics.chosen // 2, best)
+
+
+def test_candidate_probs_are_checked():
+    s = random_scene(1, num_agents=2, num_particles=20, seed=6)
+    refs = _two_candidates(s)
+    planner = Planner(PlannerConfig(name="no_probing", iterations=2))
+    good = s.prediction.probs[:, None].expand(1, 2, 2, 3).contiguous()
+    for bad, what in [(good[:, :1], "shape"), (good * 2, "sums to"), (good.clone().fill_(float("nan")), "finite|NaN"),
+                      (good - 0.5, "negative")]:
+        with pytest.raises(ValueError, match="candidate_probs"):
+            planner.plan(s.ego, refs, s.prediction, candidate_probs=bad)

@@ -98,7 +98,7 @@ def candidate_motion(s0: np.ndarray, v0: np.ndarray, acc: np.ndarray, tau: np.nd
 
 
 def driver_features(state: np.ndarray, others: np.ndarray, others_mask: np.ndarray, cfg: DriverConfig,
-                    v_bar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                    v_bar: np.ndarray, paths: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Reward features of every candidate, and which candidates are safe.
 
     Everything is in each agent's own lane frame (s along the lane, l lateral).
@@ -109,6 +109,9 @@ def driver_features(state: np.ndarray, others: np.ndarray, others_mask: np.ndarr
         others_mask: (N, J) bool, real entries of ``others``.
         cfg: driver settings.
         v_bar: (N,) desired speeds [m/s].
+        paths: (N, J, T, 2) [s, l] of the others at τ = dt .. T dt; None: their
+            current velocity held (what the drivers assume). The planner's mode
+            probabilities pass the ego's candidate plans here.
     Returns:
         features: (N, A, 3) summed [-|v - v̄|, Σ_j d_sat(d_ij), -‖x - x̄‖] per candidate.
         margin: (N, A) smallest bumper gap to a current leader over the horizon
@@ -130,12 +133,16 @@ def driver_features(state: np.ndarray, others: np.ndarray, others_mask: np.ndarr
     s_ref = s0[:, None, None] + np.asarray(v_bar, dtype=float)[:, None, None] * tau
     lane = -np.sqrt((s - s_ref) ** 2 + (l0 ** 2)[:, None, None]).sum(-1)
 
-    # others at constant velocity: (N, J, T)
-    os_ = others[..., 0:1] + others[..., 2:3] * tau
     dl0 = others[..., 1] - l0[:, None]  # (N, J)
+    if paths is None:  # others at constant velocity: (N, J, T)
+        os_ = others[..., 0:1] + others[..., 2:3] * tau
+        dl = dl0[..., None] + others[..., 3:4] * tau
+    else:
+        paths = np.asarray(paths, dtype=float)
+        os_, dl = paths[..., 0], paths[..., 1] - l0[:, None, None]
     side = np.where(dl0 >= 0, 1.0, -1.0)[..., None]
     # lateral motion stops at the agent's centre line: |Δl| shrinks to 0, never flips side
-    dl = np.maximum(side * (dl0[..., None] + others[..., 3:4] * tau), 0.0)  # (N, J, T)
+    dl = np.maximum(side * dl, 0.0)  # (N, J, T)
     ds = os_[:, None] - s[:, :, None]  # (N, A, J, T)
     L, W = cfg.vehicle_length, cfg.vehicle_width
     d = np.abs(ds) + cfg.lateral_weight * np.maximum(dl[:, None] - W, 0.0)

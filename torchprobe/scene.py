@@ -159,3 +159,21 @@ def repeat_scene(scene: PreparedScene, repeats: int) -> PreparedScene:
 def with_reference(scene: PreparedScene, reference: Tensor) -> PreparedScene:
     """The same scene with another reference (B, T+1, 4)."""
     return dataclasses.replace(scene, reference=reference)
+
+
+def with_mode_probs(scene: PreparedScene, probs: Tensor) -> PreparedScene:
+    """The same scenes with the modes weighed by ``probs (B, N, K)`` instead: the
+    prediction's p_k and the log p_k inside the static logits (padding agents keep
+    the uniform stand-in of :meth:`GaussianMixture.sanitized`)."""
+    p = scene.prediction
+    probs = torch.where(p.mask[..., None], probs, p.probs)
+    out = dataclasses.replace(scene, prediction=dataclasses.replace(p, probs=probs))
+    if scene.static_logits is None:
+        return out
+    tiny = torch.finfo(probs.dtype).tiny
+    shift = torch.log(probs.clamp_min(tiny)) - torch.log(p.probs.clamp_min(tiny))  # (B, N, K)
+    static_logits = scene.static_logits + shift[..., None]
+    S, Cbar, phi = scene.info_static
+    w = scene.log_weights.exp()
+    return dataclasses.replace(out, static_logits=static_logits,
+                               info_static=((w[:, :, None, :] * static_logits).sum(-1), Cbar, phi))

@@ -20,7 +20,7 @@ from ..costs.footprint import FootprintTerm
 from ..native import resolve
 from ..objective import Objective
 from ..safety.layer import agent_bodies, check_bodies, guarded_modes
-from ..scene import PreparedScene, prepare_scene, repeat_scene, with_reference
+from ..scene import PreparedScene, prepare_scene, repeat_scene, with_mode_probs, with_reference
 from ..types import AgentReference, EgoState, GaussianMixture, ParticleBelief
 from .fallback import braking_plan, escape_plan, fallback_accels
 from .guesses import initial_guesses
@@ -117,7 +117,7 @@ class Planner:
     def plan(self, ego: EgoState, reference: Tensor, prediction: GaussianMixture,
              belief: Optional[ParticleBelief] = None, agents: Optional[AgentReference] = None,
              warm_start: Optional[Tensor] = None, validate: bool = True,
-             candidate_cost: Optional[Tensor] = None) -> PlanResult:
+             candidate_cost: Optional[Tensor] = None, candidate_probs: Optional[Tensor] = None) -> PlanResult:
         """Plan for every scene of the batch.
 
         Args:
@@ -132,6 +132,11 @@ class Planner:
             candidate_cost: optional (B, C), added to each candidate's objective when
                 the best row is chosen (not optimised: it ranks the candidates, e.g.
                 by the progress a gap gives up, see :mod:`torchprobe.runner.reference`).
+            candidate_probs: optional (B, C, N, K), the mode probabilities each candidate's
+                rows weigh the modes by instead of ``prediction.probs`` (how likely a
+                driver is to yield can depend on the candidate, see
+                :mod:`torchprobe.runner.driver_modes`); the escape fallback keeps
+                ``prediction.probs``.
         """
         cfg = self.cfg
         oc = cfg.effective_objective()
@@ -144,7 +149,7 @@ class Planner:
         B, C = reference.shape[:2]
         use_belief = oc.alpha3 > 0
         if validate:
-            check_plan_inputs(ego, reference, prediction, belief, agents, warm_start, candidate_cost)
+            check_plan_inputs(ego, reference, prediction, belief, agents, warm_start, candidate_cost, candidate_probs)
         # check_plan_inputs covered everything prepare_scene would validate
         scene = prepare_scene(ego, reference[:, 0], prediction, oc,
                               belief if use_belief else None, agents if use_belief else None, validate=False)
@@ -152,15 +157,20 @@ class Planner:
         dtype, device = scene.state0.dtype, scene.state0.device
         G = len(cfg.guesses)
 
-        # rows: scene-major, then candidate reference, then guess
-        rows = repeat_scene(scene, C * G)
+        # rows: scene-major, then candidate reference, then guess. With candidate_probs
+        # the solve's scenes are (scene, candidate) pairs, each with its own p_k.
+        solved = scene
+        if candidate_probs is not None:
+            N, K = prediction.num_agents, prediction.num_modes
+            solved = with_mode_probs(repeat_scene(scene, C), candidate_probs.reshape(B * C, N, K).to(dtype))
+        rows = repeat_scene(solved, B * C * G // solved.batch_size)
         rows = with_reference(rows, reference.repeat_interleave(G, dim=1).reshape(B * C * G, T + 1, 4))
         u0 = initial_guesses(cfg.guesses, warm_start, B, T, cfg.accel_bounds, cfg.yaw_rate_bounds, dtype, device)
         u0 = u0[:, None].expand(B, C, G, T, 2).reshape(B * C * G, T, 2)
 
         bounds = torch.tensor([cfg.accel_bounds, cfg.yaw_rate_bounds], dtype=dtype, device=device)
         if native_solve_applies(cfg, device):  # the whole solve in one C++ call; _solve is its reference
-            best_u, _, iters, converged, history, aux = native_solve(cfg, scene, rows, u0, bounds)
+            best_u, _, iters, converged, history, aux = native_solve(cfg, solved, rows, u0, bounds)
         else:
             best_u, _, iters, converged, history, aux = self._solve(rows, u0, bounds)
 

@@ -11,8 +11,8 @@ from typing import Optional
 import torch
 
 from ..behaviour import NUM_FEATURES
-from ..types import (AgentReference, EgoState, GaussianMixture, ParticleBelief, _check_finite, _check_magnitude,
-                     _check_tensor, _shape, check_consistent)
+from ..types import (PROB_ATOL, AgentReference, EgoState, GaussianMixture, ParticleBelief, _check_finite,
+                     _check_magnitude, _check_tensor, _shape, check_consistent)
 
 Tensor = torch.Tensor
 
@@ -24,7 +24,8 @@ def _expect(name: str, value, cls) -> None:
 
 def check_plan_inputs(ego: EgoState, reference: Tensor, prediction: GaussianMixture,
                       belief: Optional[ParticleBelief] = None, agents: Optional[AgentReference] = None,
-                      warm_start: Optional[Tensor] = None, candidate_cost: Optional[Tensor] = None) -> None:
+                      warm_start: Optional[Tensor] = None, candidate_cost: Optional[Tensor] = None,
+                      candidate_probs: Optional[Tensor] = None) -> None:
     """Raise ``ValueError`` naming the field unless the inputs fit together.
 
     Args:
@@ -35,6 +36,8 @@ def check_plan_inputs(ego: EgoState, reference: Tensor, prediction: GaussianMixt
         agents: AgentReference (B, N, ·).
         warm_start: (B, T, 2) finite controls.
         candidate_cost: (B, C) finite selection costs.
+        candidate_probs: (B, C, N, K) mode probabilities per candidate: finite, non-negative,
+            each real agent's row summing to 1.
 
     Checks each type's own ``validate()``, then: floating point, one dtype and one
     device across all inputs but ``candidate_cost``, the batch size B, the agent count N and the horizon T
@@ -74,9 +77,29 @@ def check_plan_inputs(ego: EgoState, reference: Tensor, prediction: GaussianMixt
         if tuple(candidate_cost.shape) != (B, reference.shape[1]):
             raise ValueError(f"candidate_cost: expected shape {(B, reference.shape[1])}, got {_shape(candidate_cost)}")
         _check_finite("candidate_cost", candidate_cost)
+    if candidate_probs is not None:
+        _check_candidate_probs(candidate_probs, prediction, reference.shape[1])
     check_consistent({
         "ego.state": ego.state, "reference": reference, "prediction.means": prediction.means,
         "belief.particles": None if belief is None else belief.particles,
         "agents.speed": None if agents is None else agents.speed,
-        "warm_start": warm_start,
+        "warm_start": warm_start, "candidate_probs": candidate_probs,
     })  # candidate_cost is not: a ranking, converted to the scores' dtype and device
+
+
+def _check_candidate_probs(probs: Tensor, prediction: GaussianMixture, C: int) -> None:
+    B, N, K = prediction.batch_size, prediction.num_agents, prediction.num_modes
+    _check_tensor("candidate_probs", probs, 4, floating=True)
+    if tuple(probs.shape) != (B, C, N, K):
+        raise ValueError(f"candidate_probs: expected shape (B={B}, C={C}, N={N}, K={K}), got {_shape(probs)}")
+    real = prediction.mask[:, None, :].expand(B, C, N)
+    _check_finite("candidate_probs", probs, real[..., None].expand_as(probs))
+    neg = (probs < 0) & real[..., None]
+    if bool(neg.any()):
+        idx = tuple(int(i) for i in neg.nonzero()[0])
+        raise ValueError(f"candidate_probs: negative probability {probs[idx].item():.3g} at index {idx}")
+    off = ((probs.sum(-1) - 1).abs() > PROB_ATOL) & real
+    if bool(off.any()):
+        idx = tuple(int(i) for i in off.nonzero()[0])
+        raise ValueError(f"candidate_probs: row at (scene, candidate, agent) {idx} sums to "
+                         f"{probs.sum(-1)[idx].item():.6g}, not 1")

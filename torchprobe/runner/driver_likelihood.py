@@ -54,6 +54,17 @@ class LaneSnapshot:
     speed: Tensor
 
 
+def keep_lines(obs: SceneObservation) -> tuple[Tensor, Tensor]:
+    """Each agent's 'keep' centre line (B, N, P, 2) float64, a straight stand-in
+    where it has none, and whether it has one (B, N)."""
+    cl = obs.lanes.centerlines[:, :, KEEP].to(torch.float64)
+    lane_ok = obs.lanes.mask[:, :, KEEP] & torch.isfinite(cl).flatten(-2).all(-1)
+    P = cl.shape[-2]
+    dummy = torch.zeros(P, 2, dtype=torch.float64, device=cl.device)
+    dummy[:, 0] = torch.arange(P, dtype=torch.float64, device=cl.device)
+    return torch.where(lane_ok[..., None, None], cl, dummy), lane_ok
+
+
 def lane_snapshot(obs: SceneObservation) -> LaneSnapshot:
     """Project every vehicle of ``obs`` (current states, ego included) onto each
     agent's 'keep' centre line (float64)."""
@@ -63,12 +74,7 @@ def lane_snapshot(obs: SceneObservation) -> LaneSnapshot:
     real = obs.agent_mask & torch.isfinite(cur).all(-1)
     vehicles = torch.cat([ego, torch.where(real[..., None], cur, torch.zeros_like(cur))], dim=1)  # (B, 1+N, 4)
     v_ok = torch.cat([torch.isfinite(ego).all(-1), real], dim=1)
-    cl = obs.lanes.centerlines[:, :, KEEP].to(torch.float64)  # (B, N, P, 2)
-    lane_ok = obs.lanes.mask[:, :, KEEP] & torch.isfinite(cl).flatten(-2).all(-1)
-    P = cl.shape[-2]
-    dummy = torch.zeros(P, 2, dtype=torch.float64, device=cl.device)
-    dummy[:, 0] = torch.arange(P, dtype=torch.float64, device=cl.device)
-    cl = torch.where(lane_ok[..., None, None], cl, dummy)
+    cl, lane_ok = keep_lines(obs)
     pts = torch.where(v_ok[..., None], vehicles[..., :2], torch.zeros_like(vehicles[..., :2]))
     proj = project_to_polyline(pts[:, None], cl[:, :, None])  # (B, N, 1+N)
     rel = vehicles[:, None, :, 2] - proj.heading
@@ -105,19 +111,28 @@ def candidate_log_probs(snapshot: LaneSnapshot, particles: Tensor, v_bar: Tensor
     mask = snapshot.others_mask.detach().cpu().numpy().reshape(B * N, -1)
     vb = np.broadcast_to(v_bar.detach().cpu().numpy().astype(float), (B, N)).reshape(B * N)
     feats, margin = driver_features(state, others, mask, cfg, vb)
-    A = feats.shape[1]
-    feats = torch.as_tensor(feats, dtype=dtype, device=device).reshape(B, N, A, 3)
-    safe = torch.as_tensor(margin >= 0.0, device=device).reshape(B, N, A)
-    widest = torch.as_tensor(margin.argmax(-1), device=device).reshape(B, N)
-    reward = torch.einsum("bnmd,bnad->bnma", particles, feats)
-    log_p = torch.log_softmax(torch.where(safe[:, :, None], rationality * reward, torch.full_like(reward, -torch.inf)),
-                              dim=-1)
-    forced = torch.full((B, N, A), -torch.inf, dtype=dtype, device=device).scatter(-1, widest[..., None], 0.0)
-    none_safe = ~safe.any(-1)
-    log_p = torch.where(none_safe[:, :, None, None], forced[:, :, None], log_p)
+    log_p = choice_log_probs(feats.reshape(B, N, -1, 3), margin.reshape(B, N, -1), particles, rationality)
     acc = torch.tensor(cfg.candidates, dtype=dtype, device=device)
     speeds = (snapshot.speed.to(dtype)[..., None] + acc * step).clamp(0.0, cfg.max_speed)
     return log_p, speeds
+
+
+def choice_log_probs(feats: np.ndarray, margin: np.ndarray, particles: Tensor, rationality: float) -> Tensor:
+    """log P(a | φ_m) = log_softmax_a(λ φ_mᵀ F_a) over the safe candidates; one-hot on
+    the widest gap where none is safe.
+
+    feats: (..., A, 3), margin: (..., A) numpy; particles: (..., M, D) -> (..., M, A)
+    """
+    dtype, device = particles.dtype, particles.device
+    feats = torch.as_tensor(feats, dtype=dtype, device=device)
+    safe = torch.as_tensor(margin >= 0.0, device=device)
+    widest = torch.as_tensor(margin.argmax(-1), device=device)
+    reward = torch.einsum("...md,...ad->...ma", particles, feats)
+    log_p = torch.log_softmax(torch.where(safe[..., None, :], rationality * reward, torch.full_like(reward, -torch.inf)),
+                              dim=-1)
+    forced = torch.full(safe.shape, -torch.inf, dtype=dtype, device=device).scatter(-1, widest[..., None], 0.0)
+    none_safe = ~safe.any(-1)
+    return torch.where(none_safe[..., None, None], forced[..., None, :], log_p)
 
 
 def driver_log_likelihood(snapshot: LaneSnapshot, particles: Tensor, v_bar: Tensor, speed_now: Tensor,

@@ -36,6 +36,7 @@ from ..types import AgentReference, EgoState, GaussianMixture
 from .belief_update import (DriverEvidence, agent_reference, belief_mode_probs, belief_observer, executed_ego_path,
                             initial_belief, intended_ego_path, update_belief)
 from .driver_likelihood import LaneSnapshot, lane_snapshot
+from .driver_modes import driver_mode_probs
 
 Tensor = torch.Tensor
 
@@ -246,10 +247,17 @@ class PlanningPipeline:
         T, dt = oc.horizon, oc.dt
         agents = agent_reference(obs, v_bar, T, dt)
         weighed = mixture
-        if self.belief_probs:
+        extra = {} if candidate_cost is None else {"candidate_cost": candidate_cost}
+        per_candidate = None
+        if self.belief_probs and self.belief_cfg.observation == "driver":
+            # the drivers' own model, for each candidate's path (driver_modes.py)
+            ref = reference if reference.dim() == 4 else reference[:, None]
+            per_candidate = driver_mode_probs(obs, rows.belief, mixture, ref[:, :, 1:, :2], dt, agents.speed,
+                                              self.belief_cfg)
+            extra["candidate_probs"] = per_candidate
+        elif self.belief_probs:
             weighed = dataclasses.replace(mixture, probs=belief_mode_probs(
                 rows.belief, mixture, agents, intended_ego_path(obs.ego, rows.prev_path, T, dt), oc))
-        extra = {} if candidate_cost is None else {"candidate_cost": candidate_cost}
         result: PlanResult = self.planner.plan(EgoState(obs.ego), reference, weighed, rows.belief, agents,
                                                warm_start=rows.warm, **extra)
         d = result.diagnostics
@@ -261,6 +269,9 @@ class PlanningPipeline:
             states = torch.where(bad[:, None, None], fb_x, states)
         fell_back = d.fell_back.detach().to(torch.bool).reshape(-1) | bad.to(d.fell_back.device)
         chosen = d.chosen.detach() // max(len(self.cfg.guesses), 1)
+        if per_candidate is not None:  # what the returned plan weighed the modes by
+            pick = chosen.to(per_candidate.device).clamp_max(per_candidate.shape[1] - 1)
+            weighed = dataclasses.replace(mixture, probs=per_candidate[torch.arange(len(pick)), pick])
         return PlanStep(result=result, controls=controls, states=states, mixture=weighed, predicted=mixture,
                         agents=agents, fell_back=fell_back, non_finite=bad, chosen=chosen)
 
