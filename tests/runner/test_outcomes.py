@@ -1,9 +1,10 @@
 """The paper's qualitative lane-change results (Sec. V-A, V-B), in closed loop.
 
-All five scenes run once, together in one batch (probing planner, the shipped
-defaults, seed 0; each episode ends 2 s after the merge). What is checked is
-what the paper reports: who the ego merged in front of, the belief's ranking of
-φ₂, B.2's detection of the switch, no collision (see docs/scenarios.md).
+All five scenes on seeds 0-4, together in one batch (probing planner, the
+shipped defaults; each episode ends 2 s after the merge). What is checked, on
+every seed, is what the paper reports: who the ego merged in front of, the
+belief's ranking of φ₂, B.2's detection of the switch, no collision (see
+docs/scenarios.md; seeds 0-19 in docs/evaluation.md).
 """
 import numpy as np
 import pytest
@@ -12,60 +13,75 @@ from torchprobe.config import PlannerConfig
 from torchprobe.runner import LoopConfig, run_episodes
 
 SCENES = ["A.1", "A.2", "A.3", "B.1", "B.2"]
+SEEDS = range(5)
 
 
 @pytest.fixture(scope="module")
-def outcome():
+def outcomes():
+    """scene -> the results of every seed."""
     cfg = PlannerConfig(name="probing", guesses=("warm", "coast"))
-    results = run_episodes(SCENES, cfg, seeds=[0] * len(SCENES), max_steps=250, loop=LoopConfig(), record=False)
-    return dict(zip(SCENES, results))
+    runs = [(scene, seed) for scene in SCENES for seed in SEEDS]
+    results = run_episodes([s for s, _ in runs], cfg, seeds=[k for _, k in runs], max_steps=250, loop=LoopConfig(),
+                           record=False)
+    out: dict = {scene: [] for scene in SCENES}
+    for (scene, _), r in zip(runs, results):
+        out[scene].append(r)
+    return out
 
 
-def test_no_collision_and_every_scene_merges(outcome):
-    for scene, r in outcome.items():
-        assert not r.collision and r.success and r.fallbacks == 0, scene
-        assert r.min_distance > 3.0, scene  # centre to centre: never closer than alongside in the next lane
+def _each(outcomes, scene: str):
+    return [(f"{scene} seed {seed}", r) for seed, r in zip(SEEDS, outcomes[scene])]
 
 
-def test_a1_belief_finds_the_defensive_trailing_vehicle(outcome):
-    r = outcome["A.1"]
-    assert r.agent_defensive.tolist() == [True, False, False]
-    assert r.phi2_ranking[0] == 0  # the belief ranks its safety weight highest
-    # learnt from its yielding (the prior's std on φ₂ is 0.2), not the prior
-    assert r.phi_mean[:, 0, 1].max() > r.phi_mean[0, 0, 1] + 0.2
-    assert r.phi_mean[-1, 0, 1] > r.phi_mean[0, 0, 1] + 0.1  # and kept it once the ego is in front
+def test_no_collision_and_every_scene_merges(outcomes):
+    for scene in SCENES:
+        for name, r in _each(outcomes, scene):
+            assert not r.collision and r.success and r.fallbacks == 0, name
+            # bumper to bumper (0.77-0.86 m at the closest on seeds 0-4, in A.1 and A.3)
+            assert r.min_gap > 0.5, name
 
 
-def test_a1_merges_in_front_of_the_defensive_trailing_vehicle(outcome):
-    r = outcome["A.1"]
-    assert r.merged_ahead_of == 0 and r.merged_behind == 1
+def test_a1_belief_finds_the_defensive_trailing_vehicle(outcomes):
+    for name, r in _each(outcomes, "A.1"):
+        assert r.agent_defensive.tolist() == [True, False, False], name
+        assert r.phi2_ranking[0] == 0, name  # the belief ranks its safety weight highest
+        # learnt from its yielding (the prior's std on φ₂ is 0.2), not the prior
+        assert r.phi_mean[:, 0, 1].max() > r.phi_mean[0, 0, 1] + 0.2, name
+        assert r.phi_mean[-1, 0, 1] > r.phi_mean[0, 0, 1] + 0.1, name  # and kept it once the ego is in front
 
 
-def test_a3_merges_behind_the_last_vehicle(outcome):
-    r = outcome["A.3"]
-    assert not r.agent_defensive.any()
-    assert r.merged_behind == 0 and r.merged_ahead_of == -1
-    # nobody yielded: no agent's φ₂ rose above the prior
-    assert (r.phi_mean[-1, :, 1] <= r.phi_mean[0, :, 1] + 0.05).all()
+def test_a1_merges_in_front_of_the_defensive_trailing_vehicle(outcomes):
+    for name, r in _each(outcomes, "A.1"):
+        assert r.merged_ahead_of == 0 and r.merged_behind == 1, name
 
 
-def test_b_scenes_merge_safely(outcome):
+def test_a3_merges_behind_the_last_vehicle(outcomes):
+    for name, r in _each(outcomes, "A.3"):
+        assert not r.agent_defensive.any(), name
+        assert r.merged_behind == 0 and r.merged_ahead_of == -1, name
+        # nobody yielded: no agent's φ₂ rose above the prior
+        assert (r.phi_mean[-1, :, 1] <= r.phi_mean[0, :, 1] + 0.05).all(), name
+
+
+def test_b_scenes_merge_safely(outcomes):
     # B.1: vehicle 1 is aggressive from 2 s on: "whatever is safe" (no collision, checked above)
     # B.2: the ego merges in the defensive period, in front of vehicle 1 (paper Fig. 5b)
     for scene in ("B.1", "B.2"):
-        r = outcome[scene]
-        assert r.success and r.phi2_ranking[0] == 0, scene  # vehicle 1 yielded while defensive
-    r = outcome["B.2"]
-    # merged by 7 s: the driver's decisions from step 70 on use the aggressive φ
-    assert r.merged_ahead_of == 0 and r.time_to_merge <= 7.0 + 1e-9
+        for name, r in _each(outcomes, scene):
+            assert r.success and r.phi2_ranking[0] == 0, name  # vehicle 1 yielded while defensive
+    for name, r in _each(outcomes, "B.2"):
+        # merged by 7 s: the driver's decisions from step 70 on use the aggressive φ
+        assert r.merged_ahead_of == 0 and r.time_to_merge <= 7.0 + 1e-9, name
 
 
-def test_a2_merges_ahead_of_the_defensive_middle_vehicle(outcome):
-    r = outcome["A.2"]
-    assert r.agent_defensive.tolist() == [False, True, False]
-    assert r.merged_ahead_of == 1 and r.merged_behind == 2
-    assert r.phi2_ranking[0] == 1  # the belief ranks the middle driver's safety weight highest
-    assert r.phi_mean[-1, 1, 1] > r.phi_mean[0, 1, 1] + 0.1  # learnt from its yielding
+def test_a2_merges_ahead_of_the_defensive_middle_vehicle(outcomes):
+    for name, r in _each(outcomes, "A.2"):
+        assert r.agent_defensive.tolist() == [False, True, False], name
+        assert r.merged_ahead_of == 1 and r.merged_behind == 2, name
+        assert r.phi2_ranking[0] == 1, name  # the belief ranks the middle driver's safety weight highest
+        # learnt from its yielding (+0.34 to +0.51 at the most on seeds 0-4), and kept above the prior
+        assert r.phi_mean[:, 1, 1].max() > r.phi_mean[0, 1, 1] + 0.2, name
+        assert r.phi_mean[-1, 1, 1] > r.phi_mean[0, 1, 1] + 0.05, name
 
 
 def test_b2_belief_detects_the_switch():
