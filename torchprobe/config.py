@@ -300,9 +300,11 @@ class BeliefConfig(CheckedConfig):
     # a mixture of the driver types below, num_particles / C particles per type, each
     # type's mass kept through resampling (a regime-switching filter: a type the
     # evidence has all but ruled out is still there when a driver switches to it).
-    # "types" with observation "driver" reads the lane-change drivers far better
-    # (docs/evaluation.md#the-drivers-own-model-as-the-belief), but the planner reads the belief
-    # through its own reward model, and with it A.1 and A.2 merge behind the last car
+    # "types" with observation "driver" reads the lane-change drivers far better, and
+    # the planner then weighs the modes by the drivers' model too, per candidate
+    # (runner/driver_modes.py); opt-in, because once the belief is sure the probing
+    # planner's information term vanishes and A.2 merges behind the last car
+    # (docs/evaluation.md#the-drivers-own-model-as-the-belief)
     prior: Literal["gaussian", "types"] = "gaussian"
     # [φ] the types' mean φ, C of them: the Monte Carlo scenes' aggressive and defensive
     # means (paper Sec. V)
