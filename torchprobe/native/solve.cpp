@@ -50,12 +50,12 @@ struct Problem {
 // Per-thread scratch for one row's evaluation.
 template <typename scalar_t>
 struct Work {
-  std::vector<scalar_t> u, x, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, scratch, gk, gd;
+  std::vector<scalar_t> u, x, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, scratch, gk, gd, dd, dth;
   std::vector<char> clamp;
   Work(const Problem<scalar_t>& p)
       : u(p.T * 2), x((p.T + 1) * 4), G(p.T * 4), Gu(p.T * 2), gpos(p.T * 2), gfoot(p.T * 4),
         risk(p.N * p.K * p.T), riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M), qq(p.K * p.M), scratch(3 * p.M),
-        gk(p.K), gd(p.K), clamp(p.T) {}
+        gk(p.K), gd(p.K), dd(p.K * p.T), dth(p.K * p.T), clamp(p.T) {}
 };
 
 // f(z) of row `row` and its gradient with respect to z (T, 2) into gz; returns f.
@@ -150,11 +150,14 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       }
       if (!any) continue;  // every mode cut off: Info^i = 0, whatever the KL
       const scalar_t* mu = p.means + sn * K * T * 2;
-      for (int64_t k = 0; k < K; ++k) {  // behaviour.distance_feature
+      for (int64_t k = 0; k < K; ++k) {  // behaviour.distance_feature; d and tanh kept for the gradient
         scalar_t acc = 0;
         for (int64_t t = 0; t < T; ++t) {
           const scalar_t dx = mu[(k * T + t) * 2] - x[(t + 1) * 4], dy = mu[(k * T + t) * 2 + 1] - x[(t + 1) * 4 + 1];
-          acc += p.d_max * std::tanh(std::sqrt(dx * dx + dy * dy + scalar_t(1e-12)) / p.d_max);
+          const scalar_t d = std::sqrt(dx * dx + dy * dy + scalar_t(1e-12)), th = std::tanh(d / p.d_max);
+          w.dd[k * T + t] = d;
+          w.dth[k * T + t] = th;
+          acc += p.d_max * th;
         }
         w.dist[k] = acc;
       }
@@ -168,7 +171,7 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
         if (w.gd[k] == 0) continue;
         for (int64_t t = 0; t < T; ++t) {
           const scalar_t dx = x[(t + 1) * 4] - mu[(k * T + t) * 2], dy = x[(t + 1) * 4 + 1] - mu[(k * T + t) * 2 + 1];
-          const scalar_t d = std::sqrt(dx * dx + dy * dy + scalar_t(1e-12)), th = std::tanh(d / p.d_max);
+          const scalar_t d = w.dd[k * T + t], th = w.dth[k * T + t];
           const scalar_t c = w.gd[k] * (scalar_t(1) - th * th) / d;
           w.G[t * 4] += c * dx;
           w.G[t * 4 + 1] += c * dy;
