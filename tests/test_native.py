@@ -82,6 +82,38 @@ def test_without_a_compiler_planning_runs_on_the_torch_kernels(tmp_path):
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
 
 
+def test_the_build_matches_the_cpu(monkeypatch):
+    suffix, flags = native.isa_flags()
+    wide = torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512")
+    assert (suffix, flags) == (("_avx2", ["-mavx2", "-mfma"]) if wide else ("", []))
+    monkeypatch.setenv("TORCHPROBE_NATIVE_ISA", "baseline")
+    assert native.isa_flags() == ("", [])
+
+
+@pytest.mark.slow
+def test_the_baseline_build_runs_the_same_solves():
+    # what a CPU without AVX2 builds and runs: the native solves equal the torch ones there too
+    code = textwrap.dedent("""
+        import dataclasses, torch
+        import torchprobe.native as native
+        from torchprobe.config import PlannerConfig
+        from torchprobe.planner import Planner
+        from torchprobe.synthetic import random_scene
+        assert native.isa_flags() == ("", [])
+        s = random_scene(4, num_particles=30, dtype=torch.float64, seed=4)
+        args = (s.ego, s.reference, s.prediction, s.belief, s.agents)
+        for name in ("probing", "no_probing"):
+            cfg = PlannerConfig(name=name, iterations=20)
+            a = Planner(dataclasses.replace(cfg, backend="native")).plan(*args)
+            b = Planner(dataclasses.replace(cfg, backend="torch")).plan(*args)
+            assert torch.allclose(a.controls, b.controls, rtol=0, atol=1e-9), name
+        print("ok")
+    """)
+    env = dict(os.environ, TORCHPROBE_NATIVE_ISA="baseline")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
+
+
 def _plans_near_agents(means: torch.Tensor, seed: int) -> torch.Tensor:
     """Ego plans (B, T+1, 4) that wander among the agents' mode paths, so that some
     steps overlap a body, some come near one and some are clear."""

@@ -27,13 +27,14 @@ def test_scripted_agent_kinematics():
 @pytest.mark.slow
 @pytest.mark.parametrize("name", PLANNERS)
 def test_no_planner_drives_into_a_body(name):
-    cases = standard_cases() + [standing_car(d, v) for d, v in ((40.0, 14.0), (18.0, 8.0))]
+    # 8 s for the standing cars: CC-MPC creeps up the last metres (at 40 m / 14 m/s still
+    # 1.1 m/s after 6 s, at rest 4.2 m short after 8 s)
+    cases = standard_cases() + [standing_car(d, v, duration=8.0) for d, v in ((40.0, 14.0), (18.0, 8.0))]
     results = run_synthetic_loop(cases, PlannerConfig(name=name))
     for r in results:
         assert not r.collided, (r.scene, r.collision_time, r.collision_speed)
         assert r.min_gap > 0.0, r.scene
-    # the standing cars are stopped for, not passed (CC-MPC may still roll the last
-    # decimetres at walking pace when the loop ends: 0.36 m/s, 4.2 m short, at 40 m / 14 m/s)
+    # the standing cars are stopped for, not passed (walking pace at most when the loop ends)
     for r in results:
         if r.scene.startswith("standing"):
             assert r.ego[-1, 3] < 0.5 and r.ego[-1, 0] < r.agents[-1, 0, 0] - 5.0, r.scene

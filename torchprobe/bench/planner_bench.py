@@ -209,6 +209,13 @@ def _planner_config(name: str, compile_: bool = False, **overrides):
     return dataclasses.replace(PlannerConfig(name=name, compile=compile_), **overrides)
 
 
+def _native_isa() -> str:
+    """Which build of the native kernels this machine runs: avx2 or baseline."""
+    from ..native import isa_flags
+
+    return "avx2" if isa_flags()[0] else "baseline"
+
+
 def machine_info(threads: Optional[int] = None) -> dict:
     """Header facts: machine, cores, threads, versions, date, load average."""
     import torch
@@ -231,6 +238,7 @@ def machine_info(threads: Optional[int] = None) -> dict:
         "torch_threads": torch.get_num_threads(),
         "torch_interop_threads": torch.get_num_interop_threads(),
         "torch_version": torch.__version__,
+        "native_isa": _native_isa(),
         "python_version": platform.python_version(),
         "casadi_version": casadi_version,
         "ram_gib": _total_ram_gib(),
@@ -773,7 +781,7 @@ def format_report(r: dict) -> str:
           f"- machine: {h['cpu_model']} ({h['processor']}), {h['platform']}, "
           f"{_f(h.get('ram_gib'), '{:.1f}')} GiB RAM",
           f"- cores: os.cpu_count() = {h['cpu_count']}; torch threads = {h['torch_threads']} "
-          f"(interop {h['torch_interop_threads']})",
+          f"(interop {h['torch_interop_threads']}); native kernels: {h.get('native_isa', '?')} build",
           f"- load average (1/5/15 min): start {h.get('loadavg_start')}, end {h.get('loadavg_end')}",
           f"- torch {h['torch_version']}, python {h['python_version']}, "
           f"casadi {h.get('casadi_version') or 'not installed'}",

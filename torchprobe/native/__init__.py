@@ -54,13 +54,34 @@ def load() -> Any:
                 # lets comparisons become selects there and -fno-math-errno sqrt an instruction (no FP traps
                 # nor errno are relied on; NaN and inf stay IEEE)
                 digest = hashlib.sha1(b"".join(p.read_bytes() for p in _HEADERS)).hexdigest()[:16]
-                cpp_extension.load(name="torchprobe_native", sources=[str(p) for p in _SOURCES],
-                                   extra_cflags=["-O3", "-fopenmp-simd", "-fno-trapping-math", "-fno-math-errno", f"-DTORCHPROBE_HEADERS={digest}"], is_python_module=False,
-                                   verbose=bool(os.environ.get("TORCHPROBE_NATIVE_VERBOSE")))
+                suffix, isa = isa_flags()
+                cpp_extension.load(name=f"torchprobe_native{suffix}", sources=[str(p) for p in _SOURCES],
+                                   extra_cflags=["-O3", "-fopenmp-simd", "-fno-trapping-math", "-fno-math-errno",
+                                                 *isa, f"-DTORCHPROBE_HEADERS={digest}"],
+                                   is_python_module=False, verbose=bool(os.environ.get("TORCHPROBE_NATIVE_VERBOSE")))
                 _module = torch.ops.torchprobe
             except Exception as e:  # no compiler, no ninja, a failed build: the torch path runs
                 _error = f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
     return _module
+
+
+def isa_flags() -> tuple[str, list[str]]:
+    """The build's name suffix and instruction-set flags on this CPU: AVX2 and FMA where
+    torch finds them (the particle and step loops run 8 floats wide; measured 2.2x on the
+    soft barrier), else the x86-64 baseline. The name keeps the two builds apart, so
+    that a cache shared by machines with different CPUs never loads one a CPU cannot run.
+    ``TORCHPROBE_NATIVE_ISA=baseline`` builds the baseline anyway. FMA rounds a * b + c
+    once, so the two builds differ in the last bits."""
+    import platform
+
+    import torch
+
+    if os.environ.get("TORCHPROBE_NATIVE_ISA", "").strip().lower() == "baseline":
+        return "", []
+    if platform.machine().lower() in ("x86_64", "amd64") and torch.backends.cpu.get_cpu_capability() in ("AVX2",
+                                                                                                         "AVX512"):
+        return "_avx2", ["-mavx2", "-mfma"]
+    return "", []
 
 
 def _ninja_on_path() -> None:

@@ -6,6 +6,7 @@
 #pragma once
 
 #include <algorithm>
+#include <bit>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -46,12 +47,9 @@ inline double fast_exp(double x) {
   p = p * r + 0.5;
   p = p * r + 1.0;
   p = p * r + 1.0;
-  int64_t ti, si;
-  std::memcpy(&ti, &t, 8);
-  std::memcpy(&si, &shift, 8);
+  const int64_t ti = std::bit_cast<int64_t>(t), si = std::bit_cast<int64_t>(shift);
   const int64_t bits = (ti - si + 1023) << 52;
-  double scale;
-  std::memcpy(&scale, &bits, 8);
+  const double scale = std::bit_cast<double>(bits);
   double y = p * scale;
   y = x < -708.0 ? 0.0 : y;
   y = x > 709.0 ? std::numeric_limits<double>::infinity() : y;
@@ -71,12 +69,9 @@ inline float fast_exp(float x) {
   p = p * r + 0.5f;
   p = p * r + 1.0f;
   p = p * r + 1.0f;
-  int32_t ti, si;
-  std::memcpy(&ti, &t, 4);
-  std::memcpy(&si, &shift, 4);
+  const int32_t ti = std::bit_cast<int32_t>(t), si = std::bit_cast<int32_t>(shift);
   const int32_t bits = (ti - si + 127) << 23;
-  float scale;
-  std::memcpy(&scale, &bits, 4);
+  const float scale = std::bit_cast<float>(bits);
   float y = p * scale;
   y = x < -87.0f ? 0.0f : y;
   y = x > 88.0f ? std::numeric_limits<float>::infinity() : y;
@@ -84,13 +79,11 @@ inline float fast_exp(float x) {
 }
 
 inline double fast_log(double x) {
-  int64_t bits;
-  std::memcpy(&bits, &x, 8);
+  const int64_t bits = std::bit_cast<int64_t>(x);
   // exponent and mantissa in [1, 2), then the mantissa moved into [sqrt(1/2), sqrt(2))
   int64_t e = ((bits >> 52) & 0x7ff) - 1023;
   int64_t mb = (bits & 0x000fffffffffffffLL) | 0x3ff0000000000000LL;
-  double m;
-  std::memcpy(&m, &mb, 8);
+  double m = std::bit_cast<double>(mb);
   const bool high = m > 1.4142135623730951;
   m = high ? 0.5 * m : m;
   e = high ? e + 1 : e;
@@ -116,12 +109,10 @@ inline double fast_log(double x) {
 }
 
 inline float fast_log(float x) {
-  int32_t bits;
-  std::memcpy(&bits, &x, 4);
+  const int32_t bits = std::bit_cast<int32_t>(x);
   int32_t e = ((bits >> 23) & 0xff) - 127;
   int32_t mb = (bits & 0x007fffff) | 0x3f800000;
-  float m;
-  std::memcpy(&m, &mb, 4);
+  float m = std::bit_cast<float>(mb);
   const bool high = m > 1.41421356f;
   m = high ? 0.5f * m : m;
   e = high ? e + 1 : e;
@@ -275,6 +266,9 @@ scalar_t soft_barrier_row(const scalar_t* ego, int64_t ego_stride, const scalar_
                           int64_t N, int64_t K, int64_t T, scalar_t alpha, scalar_t L, scalar_t beta, scalar_t* risk,
                           scalar_t* grad, int64_t grad_stride) {
   const bool on_plan = risk_pos == nullptr;
+  // where the risk is measured from, without a branch in the loops (so that they vectorise)
+  const scalar_t* rp = on_plan ? ego : risk_pos;
+  const int64_t rs = on_plan ? ego_stride : 2;
   const scalar_t one = 1, zero = 0, half = 0.5;
   scalar_t acc = 0;
   for (int64_t n = 0; n < N; ++n) {
@@ -288,8 +282,7 @@ scalar_t soft_barrier_row(const scalar_t* ego, int64_t ego_stride, const scalar_
       scalar_t* rk = risk + nk * T;
       if (!live) {  // the risk only (the information term's cutoff reads it)
         for (int64_t t = 0; t < T; ++t) {
-          const scalar_t rx = (on_plan ? ego[t * ego_stride] : risk_pos[t * 2]) - mu[t * 2];
-          const scalar_t ry = (on_plan ? ego[t * ego_stride + 1] : risk_pos[t * 2 + 1]) - mu[t * 2 + 1];
+          const scalar_t rx = rp[t * rs] - mu[t * 2], ry = rp[t * rs + 1] - mu[t * 2 + 1];
           const scalar_t W = std::sqrt(std::max(rx * rx + ry * ry + b2[t], zero));
           rk[t] = p * (one + fast_exp(-alpha * W));
         }
@@ -303,8 +296,7 @@ scalar_t soft_barrier_row(const scalar_t* ego, int64_t ego_stride, const scalar_
         const scalar_t Pdx = pxx * dx + pxy * dy, Pdy = pxy * dx + pyy * dy;
         const scalar_t m2 = dx * Pdx + dy * Pdy;
         const scalar_t m = std::sqrt(m2 < zero ? zero : m2);  // NaN stays NaN: the row falls back
-        const scalar_t rx = on_plan ? dx : risk_pos[t * 2] - mu[t * 2];
-        const scalar_t ry = on_plan ? dy : risk_pos[t * 2 + 1] - mu[t * 2 + 1];
+        const scalar_t rx = rp[t * rs] - mu[t * 2], ry = rp[t * rs + 1] - mu[t * 2 + 1];  // dx, dy on the plan
         const scalar_t w2 = rx * rx + ry * ry + b2[t];
         const scalar_t W = std::sqrt(w2 < zero ? zero : w2);
         const scalar_t ex = fast_exp(-alpha * W);
