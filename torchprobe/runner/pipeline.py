@@ -153,7 +153,9 @@ class PlanningPipeline:
             ``planner_cfg`` says how it is configured, unless it has a ``cfg``).
         predictor: the planner's predictor; horizon and dt must be the planner's.
         belief: the belief's config (with ``observation == "speed_modes"`` the
-            update scores a glk_speed predictor of its own, run beside ``predictor``).
+            update scores a glk_speed predictor of its own, run beside ``predictor``;
+            with ``"driver"`` the planner is given the mode probabilities per candidate,
+            ``plan(..., candidate_probs=)``, see :mod:`.driver_modes`).
         mode_probs: what the planner weighs the modes by: "belief"
             (:func:`belief_mode_probs`), "predictor" (as predicted), or "auto": belief
             for the planners that keep one (probing, no_probing), predictor for
