@@ -351,6 +351,11 @@ class BeliefConfig(CheckedConfig):
     driver: DriverConfig = field(default_factory=DriverConfig)
     # λ of observation "driver" [1/reward]: P(a | φ) ∝ exp(λ φᵀ F_a) over the candidates
     driver_rationality: float = 10.0
+    # [-] with observation "driver", the share of the predictor's own p_k in the planner's
+    # per-candidate mode probabilities (runner/driver_modes.py): 0.05 keeps a mode the
+    # predictor gives 0.4 or more above the safety layer's prob_floor (0.02) however sure
+    # the belief is
+    driver_prediction_share: float = 0.05
     observation_accelerations: tuple[float, ...] = (-1.5, -0.5, 0.0, 0.5, 1.5)
     # [m/s] std of the observed speed about a mode's or candidate's (observations
     # "speed_modes" and "driver")
@@ -377,6 +382,9 @@ class BeliefConfig(CheckedConfig):
         if self.leader_gap is not None:
             _non_negative(path, "leader_gap", self.leader_gap)
         _positive(path, "driver_rationality", self.driver_rationality)
+        if not 0.0 <= self.driver_prediction_share <= 1.0:
+            raise ConfigError(f"{path}.driver_prediction_share: expected a value in [0, 1], "
+                              f"got {self.driver_prediction_share}")
         self._check_types(path)
         acc = self.observation_accelerations
         if not 2 <= len(acc) < 50 or any(b <= a for a, b in zip(acc, acc[1:])):

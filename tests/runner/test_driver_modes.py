@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchprobe.config import PHI_AGGRESSIVE_MC, PHI_DEFENSIVE, BeliefConfig, DriverConfig
+from torchprobe.config import PHI_AGGRESSIVE_MC, PHI_DEFENSIVE, BeliefConfig, DriverConfig, PlannerConfig
 from torchprobe.driver_model import driver_features
 from torchprobe.envs import make_env
 from torchprobe.envs.observe import HistoryBuffer, observe, stack_observations
@@ -116,7 +116,8 @@ def _reference(obs, belief, pred, ego_paths, v_bar, cfg: BeliefConfig):
                     v_a = np.clip(v0 + a * t, 0.0, dc.max_speed)
                     k = int(np.argmin([np.abs(v_k[j] - v_a).sum() for j in range(K)]))
                     out[c, n, k] += w[n, mi] * p[ai]
-    return out
+    eps = cfg.driver_prediction_share
+    return (1 - eps) * out + eps * pred.probs[0].numpy()[None]
 
 
 def test_driver_mode_probs_equal_a_written_out_reference():
@@ -144,8 +145,14 @@ def test_a_defensive_driver_yields_to_a_candidate_that_noses_in_and_an_aggressiv
     aggressive = driver_mode_probs(obs, _belief(N, (1.0, 1e-9)), pred, paths, DT, vb, cfg)[0, :, middle]
     stay, nose = 0, 1
     assert float(defensive[nose, 0]) > float(defensive[stay, 0]) + 0.5  # yields to the ego nosing in
-    assert float(aggressive[nose, 0]) < 0.05 and float(aggressive[stay, 0]) < 0.05  # never yields
+    share = cfg.driver_prediction_share / 3  # the predictor's uniform p_k here
+    assert float(aggressive[nose, 0]) < share + 0.05 and float(aggressive[stay, 0]) < share + 0.05  # never yields
     torch.testing.assert_close(defensive.sum(-1), torch.ones(2, dtype=torch.float64))
+    # however sure the belief, a mode the predictor finds likely keeps its share and stays guarded
+    holding = GaussianMixture(pred.means, pred.covs, torch.tensor([0.05, 0.9, 0.05], dtype=torch.float64).expand(1, N, 3),
+                              pred.mask)
+    sure = driver_mode_probs(obs, _belief(N, (1e-9, 1.0)), holding, paths, DT, vb, cfg)[0, nose, middle]
+    assert float(sure[0]) > 0.9 and float(sure[1]) >= PlannerConfig().safety.prob_floor
 
 
 def test_padding_agents_keep_the_predicted_probabilities():

@@ -8,12 +8,17 @@ is the Boltzmann choice of that module with the ego moving along c's path
 (instead of at its current velocity), and each candidate acceleration counts
 for the predicted mode whose speed profile is nearest:
 
-    p̃_ck = Σ_m w_m Σ_{a → k} P(a | φ_m, ego on c)
+    p̃_ck = (1 - ε) Σ_m w_m Σ_{a → k} P(a | φ_m, ego on c) + ε p_k
+
+(p_k the predictor's, ε = ``driver_prediction_share``).
 
 Why per candidate: whether a defensive driver yields depends on whether the ego
 noses in, which is what the candidates differ in. One p̃ on the ego's previous
 plan kept an ego that had dropped back believing that a driver it knew to be
-defensive would hold his speed (scene A.1 merged behind the last car).
+defensive would hold his speed (scene A.1 merged behind the last car). Why the
+predictor's share: without it, in Monte Carlo seed 5040 the belief was sure an
+aggressive driver was defensive, his "hold" mode fell below the safety layer's
+probability floor, and the ego cut in 4.8 m ahead of him and was hit.
 
 Shapes: B scenes, C candidates, N agent slots, J = N other vehicles (the ego
 first), K modes, A driver candidates, M particles, T planner steps, S driver steps.
@@ -114,5 +119,9 @@ def driver_mode_probs(obs: SceneObservation, belief: ParticleBelief, prediction:
     onehot = candidate_modes(prediction, snap.state[..., 2], dcfg.candidates, dt, dcfg.max_speed)  # (B, N, A, K)
     probs = torch.einsum("bcna,bnak->bcnk", p_a, onehot.to(f64))
     probs = probs / probs.sum(-1, keepdim=True).clamp_min(torch.finfo(f64).tiny)
+    # a share of the predictor's own p_k: where the belief is wrong and sure of it, the
+    # modes the predictor finds likely still weigh, and stay guarded by the safety layer
+    eps = cfg.driver_prediction_share
+    probs = (1.0 - eps) * probs + eps * prediction.sanitized().probs.to(f64)[:, None]
     keep = (snap.ok & prediction.mask)[:, None, :, None]
     return torch.where(keep, probs, prediction.probs.to(f64)[:, None]).to(prediction.probs.dtype)
