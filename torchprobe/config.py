@@ -303,7 +303,7 @@ class BeliefConfig(CheckedConfig):
     # "types" with observation "driver" reads the lane-change drivers far better, and
     # the planner then weighs the modes by the drivers' model too, per candidate
     # (runner/driver_modes.py); opt-in, because once the belief is sure the probing
-    # planner's information term vanishes and A.2 merges behind the last car
+    # planner's information term vanishes and A.1 and A.2 merge behind the last car
     # (docs/evaluation.md#the-drivers-own-model-as-the-belief)
     prior: Literal["gaussian", "types"] = "gaussian"
     # [φ] the types' mean φ, C of them: the Monte Carlo scenes' aggressive and defensive
