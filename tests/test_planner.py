@@ -304,7 +304,7 @@ def test_candidate_probs_are_checked():
     refs = _two_candidates(s)
     planner = Planner(PlannerConfig(name="no_probing", iterations=2))
     good = s.prediction.probs[:, None].expand(1, 2, 2, 3).contiguous()
-    for bad, what in [(good[:, :1], "shape"), (good * 2, "sums to"), (good.clone().fill_(float("nan")), "finite|NaN"),
+    for bad, what in [(good[:, :1], "shape"), (good * 2, "sums to"), (good.clone().fill_(float("nan")), "NaN"),
                       (good - 0.5, "negative")]:
-        with pytest.raises(ValueError, match="candidate_probs"):
+        with pytest.raises(ValueError, match=f"^candidate_probs: .*{what}"):
             planner.plan(s.ego, refs, s.prediction, candidate_probs=bad)

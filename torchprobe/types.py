@@ -56,6 +56,20 @@ def _check_finite(name: str, t: Tensor, where: Optional[Tensor] = None) -> None:
         )
 
 
+def _check_probability_rows(name: str, probs: Tensor, real: Tensor, rows: str) -> None:
+    """Raise unless ``probs (..., K)`` is non-negative and sums to 1 over K where
+    ``real (...)``; ``rows`` names the leading dims in the message."""
+    neg = (probs < 0) & real[..., None]
+    if bool(neg.any()):
+        idx = tuple(int(i) for i in neg.nonzero()[0])
+        raise ValueError(f"{name}: negative probability {probs[idx].item():.3g} at index {idx}")
+    sums = probs.sum(-1)
+    off = ((sums - 1).abs() > PROB_ATOL) & real
+    if bool(off.any()):
+        idx = tuple(int(i) for i in off.nonzero()[0])
+        raise ValueError(f"{name}: row at {rows} {idx} sums to {sums[idx].item():.6g}, not 1")
+
+
 def _check_magnitude(name: str, t: Tensor, where: Optional[Tensor] = None, bound: float = MAX_ABS) -> None:
     bad = t.abs() > bound
     if where is not None:
@@ -201,15 +215,7 @@ class GaussianMixture(_Batch):
         _check_finite("probs", self.probs, m[:, :, None].expand_as(self.probs))
         _check_magnitude("covs", self.covs, m[:, :, None, None, None, None].expand_as(self.covs), MAX_ABS ** 2)
         check_spd("covs", self.covs, m[:, :, None, None].expand(B, N, K, T))
-        neg = (self.probs < 0) & m[:, :, None]
-        if bool(neg.any()):
-            idx = tuple(int(i) for i in neg.nonzero()[0])
-            raise ValueError(f"probs: negative probability {self.probs[idx].item():.3g} at index {idx}")
-        sums = self.probs.sum(-1)
-        off = ((sums - 1).abs() > PROB_ATOL) & m
-        if bool(off.any()):
-            idx = tuple(int(i) for i in off.nonzero()[0])
-            raise ValueError(f"probs: row at (scene, agent) {idx} sums to {sums[idx].item():.6g}, not 1")
+        _check_probability_rows("probs", self.probs, m, "(scene, agent)")
         return self
 
     def sanitized(self) -> "GaussianMixture":

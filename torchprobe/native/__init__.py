@@ -67,8 +67,8 @@ def load() -> Any:
 
 def isa_flags() -> tuple[str, list[str]]:
     """The build's name suffix and instruction-set flags on this CPU: AVX2 and FMA where
-    torch finds them (the particle and step loops run 8 floats wide; measured 2.2x on the
-    soft barrier), else the x86-64 baseline. The name keeps the two builds apart, so
+    torch finds them (the particle and step loops then run 8 floats wide, see
+    docs/performance.md), else the x86-64 baseline. The name keeps the two builds apart, so
     that a cache shared by machines with different CPUs never loads one a CPU cannot run.
     ``TORCHPROBE_NATIVE_ISA=baseline`` builds the baseline anyway. FMA rounds a * b + c
     once, so the two builds differ in the last bits."""

@@ -11,8 +11,8 @@ from typing import Optional
 import torch
 
 from ..behaviour import NUM_FEATURES
-from ..types import (PROB_ATOL, AgentReference, EgoState, GaussianMixture, ParticleBelief, _check_finite,
-                     _check_magnitude, _check_tensor, _shape, check_consistent)
+from ..types import (AgentReference, EgoState, GaussianMixture, ParticleBelief, _check_finite, _check_magnitude,
+                     _check_probability_rows, _check_tensor, _shape, check_consistent)
 
 Tensor = torch.Tensor
 
@@ -94,12 +94,4 @@ def _check_candidate_probs(probs: Tensor, prediction: GaussianMixture, C: int) -
         raise ValueError(f"candidate_probs: expected shape (B={B}, C={C}, N={N}, K={K}), got {_shape(probs)}")
     real = prediction.mask[:, None, :].expand(B, C, N)
     _check_finite("candidate_probs", probs, real[..., None].expand_as(probs))
-    neg = (probs < 0) & real[..., None]
-    if bool(neg.any()):
-        idx = tuple(int(i) for i in neg.nonzero()[0])
-        raise ValueError(f"candidate_probs: negative probability {probs[idx].item():.3g} at index {idx}")
-    off = ((probs.sum(-1) - 1).abs() > PROB_ATOL) & real
-    if bool(off.any()):
-        idx = tuple(int(i) for i in off.nonzero()[0])
-        raise ValueError(f"candidate_probs: row at (scene, candidate, agent) {idx} sums to "
-                         f"{probs.sum(-1)[idx].item():.6g}, not 1")
+    _check_probability_rows("candidate_probs", probs, real, "(scene, candidate, agent)")

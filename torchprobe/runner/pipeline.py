@@ -272,7 +272,7 @@ class PlanningPipeline:
         fell_back = d.fell_back.detach().to(torch.bool).reshape(-1) | bad.to(d.fell_back.device)
         chosen = d.chosen.detach() // max(len(self.cfg.guesses), 1)
         if per_candidate is not None:  # what the returned plan weighed the modes by
-            pick = chosen.to(per_candidate.device).clamp_max(per_candidate.shape[1] - 1)
+            pick = chosen.to(per_candidate.device)
             weighed = dataclasses.replace(mixture, probs=per_candidate[torch.arange(len(pick)), pick])
         return PlanStep(result=result, controls=controls, states=states, mixture=weighed, predicted=mixture,
                         agents=agents, fell_back=fell_back, non_finite=bad, chosen=chosen)
