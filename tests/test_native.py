@@ -195,16 +195,34 @@ def test_fast_exp_and_log_within_ulps_of_the_library(dtype, ulps):
     lo = -87.0 if dtype == torch.float32 else -708.0
     x = torch.cat([torch.linspace(lo, -lo, 200_001, dtype=torch.float64),
                    torch.tensor([0.0, 1e-30, -1e-30, 0.5, 1.0, 2.0])]).to(dtype)
-    e, _ = torch.ops.torchprobe.fast_exp_log(x)
+    e = torch.ops.torchprobe.fast_exp_log(x)[0]
     ref = torch.exp(x.double())
     assert float(((e.double() - ref).abs() / (ref * fi.eps)).max()) <= ulps
     pos = torch.cat([torch.logspace(-37 if dtype == torch.float32 else -307, 37 if dtype == torch.float32 else 307,
                                     200_001, dtype=torch.float64), torch.tensor([1.0, 2.0, 0.999999, 1.000001])])
-    _, lg = torch.ops.torchprobe.fast_exp_log(pos.to(dtype))
+    lg = torch.ops.torchprobe.fast_exp_log(pos.to(dtype))[1]
     ref = torch.log(pos.to(dtype).double())
     # absolute in ulps of max(|log x|, 1): near x = 1 log x -> 0 and the bound is absolute there
     assert float(((lg.double() - ref).abs() / (ref.abs().clamp_min(1.0) * fi.eps)).max()) <= ulps
     special = torch.tensor([math.nan, math.inf, -math.inf, 0.0, -1.0, 1e4, -1e4], dtype=dtype)
-    e, lg = torch.ops.torchprobe.fast_exp_log(special)
+    e, lg, _ = torch.ops.torchprobe.fast_exp_log(special)
     assert math.isnan(e[0]) and e[1] == math.inf and e[2] == 0 and e[3] == 1 and e[5] == math.inf and e[6] == 0
     assert math.isnan(lg[0]) and lg[1] == math.inf and lg[3] == -math.inf and math.isnan(lg[4])
+
+
+@pytest.mark.parametrize("dtype, ulps", [(torch.float32, 3), (torch.float64, 3)])
+def test_fast_tanh_within_ulps_of_the_library(dtype, ulps):
+    # the distance cap's and the controls' tanh (native/rows.h): relative precision kept near 0,
+    # across the switch from the polynomial to exp at |x| = 0.175, and saturated far out
+    native.load()
+    fi = torch.finfo(dtype)
+    x = torch.cat([torch.linspace(-30.0, 30.0, 200_001, dtype=torch.float64),
+                   torch.logspace(-30, 1, 20_001, dtype=torch.float64),
+                   torch.linspace(0.17, 0.18, 10_001, dtype=torch.float64)]).to(dtype)
+    x = torch.cat([x, -x])
+    th = torch.ops.torchprobe.fast_exp_log(x)[2]
+    ref = torch.tanh(x.double())
+    assert float(((th.double() - ref).abs() / (ref.abs() * fi.eps)).max()) <= ulps
+    special = torch.tensor([math.nan, math.inf, -math.inf, 0.0, 1e4, -1e4], dtype=dtype)
+    th = torch.ops.torchprobe.fast_exp_log(special)[2]
+    assert math.isnan(th[0]) and th[1] == 1 and th[2] == -1 and th[3] == 0 and th[4] == 1 and th[5] == -1

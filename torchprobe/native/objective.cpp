@@ -108,20 +108,22 @@ std::vector<at::Tensor> particle_kl(const at::Tensor& dist, const at::Tensor& st
   return {kl, pi, q};
 }
 
-// rows.h's exp and log elementwise, for the tests against the library's (tests/test_native.py).
+// rows.h's exp, log and tanh elementwise, for the tests against the library's (tests/test_native.py).
 std::vector<at::Tensor> fast_exp_log(const at::Tensor& x) {
   auto in = x.contiguous();
-  auto e = at::empty_like(in), l = at::empty_like(in);
+  auto e = at::empty_like(in), l = at::empty_like(in), th = at::empty_like(in);
   AT_DISPATCH_FLOATING_TYPES(in.scalar_type(), "fast_exp_log", [&] {
     const scalar_t* xp = in.data_ptr<scalar_t>();
     scalar_t* ep = e.data_ptr<scalar_t>();
     scalar_t* lp = l.data_ptr<scalar_t>();
+    scalar_t* tp = th.data_ptr<scalar_t>();
     for (int64_t i = 0; i < in.numel(); ++i) {
       ep[i] = torchprobe_native::fast_exp(xp[i]);
       lp[i] = torchprobe_native::fast_log(xp[i]);
+      tp[i] = torchprobe_native::fast_tanh(xp[i]);
     }
   });
-  return {e, l};
+  return {e, l, th};
 }
 
 }  // namespace

@@ -130,6 +130,33 @@ inline float fast_log(float x) {
   return x != x ? x : out;  // NaN stays NaN
 }
 
+// tanh(x) = -expm1(-2|x|) / (2 + expm1(-2|x|)) with the sign of x, vectorisable like
+// fast_exp: expm1 by its Taylor polynomial where |2x| < 0.35 (so that tanh keeps its
+// relative precision near 0), by fast_exp - 1 elsewhere; a few ulps from the library's.
+template <typename scalar_t>
+inline scalar_t fast_tanh(scalar_t x) {
+  constexpr bool wide = sizeof(scalar_t) == 8;
+  const scalar_t ax = x < 0 ? -x : x, y = scalar_t(-2) * ax;
+  scalar_t p = wide ? scalar_t(1.0 / 6227020800.0) : scalar_t(1.0 / 40320.0);  // 1/13! or 1/8!
+  if constexpr (wide) {
+    p = p * y + scalar_t(1.0 / 479001600.0);
+    p = p * y + scalar_t(1.0 / 39916800.0);
+    p = p * y + scalar_t(1.0 / 3628800.0);
+    p = p * y + scalar_t(1.0 / 362880.0);
+    p = p * y + scalar_t(1.0 / 40320.0);
+  }
+  p = p * y + scalar_t(1.0 / 5040.0);
+  p = p * y + scalar_t(1.0 / 720.0);
+  p = p * y + scalar_t(1.0 / 120.0);
+  p = p * y + scalar_t(1.0 / 24.0);
+  p = p * y + scalar_t(1.0 / 6.0);
+  p = p * y + scalar_t(0.5);
+  p = p * y + scalar_t(1);
+  const scalar_t em = ax < scalar_t(0.175) ? p * y : fast_exp(y) - scalar_t(1);
+  const scalar_t r = -em / (scalar_t(2) + em);
+  return x < 0 ? -r : r;
+}
+
 template <typename scalar_t>
 struct FootBarrier {
   // (c0 / g - 1)^2 on (0.1 c0, c0), its quadratic continuation below 0.1 c0, 0 from c0 on
@@ -171,19 +198,25 @@ struct FootConsts {
 // Footprint cost of one plan eb (T, 4) against one scene's modes: middle / tangent are
 // the x planes at the scene's (N, K, T) block, their y planes `plane` further on;
 // screen2, extra (N, K, T), guarded (N, K), at / velocity (N, K, S, 2) at that scene.
+// heading_trig (T, 2): the cos and sin of eb's headings where the caller has them, or null.
 // Adds the gradient to gb (T, 4) and returns the cost.
 template <typename scalar_t>
 scalar_t footprint_row(const scalar_t* eb, const scalar_t* middle, const scalar_t* tangent, int64_t plane,
                        const scalar_t* screen2, const scalar_t* extra, const scalar_t* guarded, const scalar_t* at,
                        const scalar_t* velocity, const scalar_t* offsets, const std::vector<int64_t>& steps,
-                       int64_t N, int64_t K, int64_t T, int64_t C, const FootConsts<scalar_t>& k, scalar_t* gb) {
+                       int64_t N, int64_t K, int64_t T, int64_t C, const FootConsts<scalar_t>& k, scalar_t* gb,
+                       const scalar_t* heading_trig = nullptr) {
   const int64_t S = static_cast<int64_t>(steps.size());
-  // the ego's heading per step, once (not once per agent mode)
-  thread_local std::vector<scalar_t> trig;
-  trig.resize(2 * T);
-  for (int64_t t = 0; t < T; ++t) {
-    trig[2 * t] = std::cos(eb[t * 4 + 2]);
-    trig[2 * t + 1] = std::sin(eb[t * 4 + 2]);
+  // the ego's heading per step (cos, sin; T, 2), once (not once per agent mode), unless given
+  thread_local std::vector<scalar_t> own;
+  const scalar_t* trig = heading_trig;
+  if (trig == nullptr) {
+    own.resize(2 * T);
+    for (int64_t t = 0; t < T; ++t) {
+      own[2 * t] = std::cos(eb[t * 4 + 2]);
+      own[2 * t + 1] = std::sin(eb[t * 4 + 2]);
+    }
+    trig = own.data();
   }
   scalar_t acc = 0;
   for (int64_t nk = 0; nk < N * K; ++nk) {
@@ -221,8 +254,8 @@ scalar_t footprint_row(const scalar_t* eb, const scalar_t* middle, const scalar_
   // RSS margins at the steps: bumper gap along the ego's heading minus the stopping distances
   for (int64_t si = 0; si < S; ++si) {
     const int64_t t = ((steps[si] % T) + T) % T;
-    const scalar_t x = eb[t * 4], y = eb[t * 4 + 1], th = eb[t * 4 + 2], v = eb[t * 4 + 3];
-    const scalar_t c = std::cos(th), s = std::sin(th);
+    const scalar_t x = eb[t * 4], y = eb[t * 4 + 1], v = eb[t * 4 + 3];
+    const scalar_t c = trig[2 * t], s = trig[2 * t + 1];
     const scalar_t v_e = std::max(v, scalar_t(0));
     scalar_t g_x = 0, g_y = 0, g_th = 0, g_v = 0;
     for (int64_t nk = 0; nk < N * K; ++nk) {

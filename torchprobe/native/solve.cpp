@@ -50,39 +50,65 @@ struct Problem {
 // Per-thread scratch for one row's evaluation.
 template <typename scalar_t>
 struct Work {
-  std::vector<scalar_t> u, x, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, scratch, gk, gd, dd, dth;
+  // tz: tanh z (T, 2); trig: cos and sin of each state's heading (T+1, 2); ref_trig: the
+  // reference's (T, 2) for the row ref_row, which stays the same over its iterations
+  std::vector<scalar_t> u, tz, x, trig, ref_trig, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, scratch, gk,
+      gd, dd, dth;
   std::vector<char> clamp;
+  int64_t ref_row = -1;
   Work(const Problem<scalar_t>& p)
-      : u(p.T * 2), x((p.T + 1) * 4), G(p.T * 4), Gu(p.T * 2), gpos(p.T * 2), gfoot(p.T * 4),
-        risk(p.N * p.K * p.T), riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M), qq(p.K * p.M), scratch(3 * p.M),
-        gk(p.K), gd(p.K), dd(p.K * p.T), dth(p.K * p.T), clamp(p.T) {}
+      : u(p.T * 2), tz(p.T * 2), x((p.T + 1) * 4), trig((p.T + 1) * 2), ref_trig(p.T * 2), G(p.T * 4), Gu(p.T * 2),
+        gpos(p.T * 2), gfoot(p.T * 4), risk(p.N * p.K * p.T), riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M),
+        qq(p.K * p.M), scratch(3 * p.M), gk(p.K), gd(p.K), dd(p.K * p.T), dth(p.K * p.T), clamp(p.T) {}
 };
+
+// a - 2 pi round(a / 2 pi): the heading error in [-pi, pi], as atan2(sin a, cos a) (tracking.wrap_angle)
+template <typename scalar_t>
+inline scalar_t wrap_angle(scalar_t a) {
+  const scalar_t two_pi = scalar_t(6.283185307179586476925286766559);
+  return a - two_pi * std::floor(a / two_pi + scalar_t(0.5));
+}
 
 // f(z) of row `row` and its gradient with respect to z (T, 2) into gz; returns f.
 template <typename scalar_t>
 scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, scalar_t* gz, Work<scalar_t>& w) {
   const int64_t T = p.T, N = p.N, K = p.K, M = p.M, s = row / p.per;
   const scalar_t dt = p.dt;
+#pragma omp simd
+  for (int64_t i = 0; i < T * 2; ++i) w.tz[i] = torchprobe_native::fast_tanh(z[i]);
   for (int64_t t = 0; t < T; ++t)
-    for (int j = 0; j < 2; ++j) w.u[t * 2 + j] = p.centre[j] + p.half[j] * std::tanh(z[t * 2 + j]);
-  // rollout (dynamics.py): explicit Euler, the speed held at >= 0 step by step
+    for (int j = 0; j < 2; ++j) w.u[t * 2 + j] = p.centre[j] + p.half[j] * w.tz[t * 2 + j];
+  // rollout (dynamics.py): explicit Euler, the speed held at >= 0 step by step; each
+  // heading's cos and sin once, for the rollout, its adjoint and the footprint term
   scalar_t* x = w.x.data();
+  scalar_t* cs = w.trig.data();
   for (int j = 0; j < 4; ++j) x[j] = p.state0[row * 4 + j];
+  cs[0] = std::cos(x[2]);
+  cs[1] = std::sin(x[2]);
   for (int64_t t = 0; t < T; ++t) {
     const scalar_t* a = x + t * 4;
     scalar_t* b = x + (t + 1) * 4;
-    b[0] = a[0] + dt * a[3] * std::cos(a[2]);
-    b[1] = a[1] + dt * a[3] * std::sin(a[2]);
+    b[0] = a[0] + dt * a[3] * cs[t * 2];
+    b[1] = a[1] + dt * a[3] * cs[t * 2 + 1];
     b[2] = a[2] + dt * w.u[t * 2 + 1];
     const scalar_t nv = a[3] + dt * w.u[t * 2];
     w.clamp[t] = nv < 0;
     b[3] = nv < 0 ? scalar_t(0) : nv;
+    cs[(t + 1) * 2] = std::cos(b[2]);
+    cs[(t + 1) * 2 + 1] = std::sin(b[2]);
   }
   std::fill(w.G.begin(), w.G.end(), scalar_t(0));
   std::fill(w.Gu.begin(), w.Gu.end(), scalar_t(0));
   const scalar_t* ref = p.reference + row * (T + 1) * 4;
   scalar_t f = 0;
   if (p.a1 != 0) {  // utility (tracking.py)
+    if (p.reference_frame && w.ref_row != row) {
+      for (int64_t t = 1; t <= T; ++t) {
+        w.ref_trig[(t - 1) * 2] = std::cos(ref[t * 4 + 2]);
+        w.ref_trig[(t - 1) * 2 + 1] = std::sin(ref[t * 4 + 2]);
+      }
+      w.ref_row = row;
+    }
     scalar_t acc = 0;
     for (int64_t t = 1; t <= T; ++t) {
       const scalar_t* st = x + t * 4;
@@ -90,12 +116,12 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       const scalar_t ex = st[0] - rt[0], ey = st[1] - rt[1];
       scalar_t e0 = ex, e1 = ey, c = 1, sn = 0;
       if (p.reference_frame) {
-        c = std::cos(rt[2]);
-        sn = std::sin(rt[2]);
+        c = w.ref_trig[(t - 1) * 2];
+        sn = w.ref_trig[(t - 1) * 2 + 1];
         e0 = c * ex + sn * ey;
         e1 = -sn * ex + c * ey;
       }
-      const scalar_t dth = st[2] - rt[2], eth = std::atan2(std::sin(dth), std::cos(dth)), ev = st[3] - rt[3];
+      const scalar_t dth = st[2] - rt[2], eth = wrap_angle(dth), ev = st[3] - rt[3];
       acc += e0 * e0 * p.q[0] + e1 * e1 * p.q[1] + eth * eth * p.q[2] + ev * ev * p.q[3];
       scalar_t* g = w.G.data() + (t - 1) * 4;
       const scalar_t g0 = 2 * p.q[0] * e0, g1 = 2 * p.q[1] * e1;
@@ -152,11 +178,16 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       const scalar_t* mu = p.means + sn * K * T * 2;
       for (int64_t k = 0; k < K; ++k) {  // behaviour.distance_feature; d and tanh kept for the gradient
         scalar_t acc = 0;
+        scalar_t* dk = w.dd.data() + k * T;
+        scalar_t* hk = w.dth.data() + k * T;
+        const scalar_t* mk = mu + k * T * 2;
+        const scalar_t inv_cap = scalar_t(1) / p.d_max;
+#pragma omp simd reduction(+ : acc)
         for (int64_t t = 0; t < T; ++t) {
-          const scalar_t dx = mu[(k * T + t) * 2] - x[(t + 1) * 4], dy = mu[(k * T + t) * 2 + 1] - x[(t + 1) * 4 + 1];
-          const scalar_t d = std::sqrt(dx * dx + dy * dy + scalar_t(1e-12)), th = std::tanh(d / p.d_max);
-          w.dd[k * T + t] = d;
-          w.dth[k * T + t] = th;
+          const scalar_t dx = mk[t * 2] - x[(t + 1) * 4], dy = mk[t * 2 + 1] - x[(t + 1) * 4 + 1];
+          const scalar_t d = std::sqrt(dx * dx + dy * dy + scalar_t(1e-12)), th = torchprobe_native::fast_tanh(d * inv_cap);
+          dk[t] = d;
+          hk[t] = th;
           acc += p.d_max * th;
         }
         w.dist[k] = acc;
@@ -186,7 +217,7 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
     const scalar_t cost = torchprobe_native::footprint_row<scalar_t>(
         x + 4, p.middle + s * NKT, p.tangent + s * NKT, p.plane, p.screen2 + s * NKT, p.extra + s * NKT,
         p.guarded + s * N * K, St ? p.at + s * N * K * St * 2 : nullptr,
-        St ? p.velocity + s * N * K * St * 2 : nullptr, p.offsets, p.steps, N, K, T, p.C, k, w.gfoot.data());
+        St ? p.velocity + s * N * K * St * 2 : nullptr, p.offsets, p.steps, N, K, T, p.C, k, w.gfoot.data(), cs + 2);
     f += p.w_foot * cost;
     for (int64_t i = 0; i < T * 4; ++i) w.G[i] += p.w_foot * w.gfoot[i];
   }
@@ -200,13 +231,13 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
     lv += w.G[t * 4 + 3];
     const scalar_t* a = x + t * 4;
     const scalar_t ga = w.clamp[t] ? scalar_t(0) : dt * lv, gw = dt * lth;
-    const scalar_t c = std::cos(a[2]), sn = std::sin(a[2]);
+    const scalar_t c = cs[t * 2], sn = cs[t * 2 + 1];
     // dF/d state_t through state_{t+1} = step(state_t, u_t)
     const scalar_t nth = lth + lx * (-dt * a[3] * sn) + ly * (dt * a[3] * c);
     const scalar_t nv = (w.clamp[t] ? scalar_t(0) : lv) + lx * dt * c + ly * dt * sn;
     lth = nth;
     lv = nv;
-    const scalar_t tz0 = std::tanh(z[t * 2]), tz1 = std::tanh(z[t * 2 + 1]);
+    const scalar_t tz0 = w.tz[t * 2], tz1 = w.tz[t * 2 + 1];
     gz[t * 2] = (ga + w.Gu[t * 2]) * p.half[0] * (scalar_t(1) - tz0 * tz0);
     gz[t * 2 + 1] = (gw + w.Gu[t * 2 + 1]) * p.half[1] * (scalar_t(1) - tz1 * tz1);
   }
