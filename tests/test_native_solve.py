@@ -59,7 +59,7 @@ def _autograd(cfg, rows, z, bounds):
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
-@pytest.mark.parametrize("name", ["probing", "no_probing"])
+@pytest.mark.parametrize("name", ["probing", "no_probing", "cc_mpc"])
 def test_objective_and_gradient_equal_autograd(name, variant):
     cfg = _cfg(name, VARIANTS[variant])
     for seed in range(3):
@@ -101,7 +101,7 @@ def _plan_both(cfg, args, **kw):
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
-@pytest.mark.parametrize("name", ["probing", "no_probing"])
+@pytest.mark.parametrize("name", ["probing", "no_probing", "cc_mpc"])
 def test_solve_equals_the_autograd_solve(name, variant):
     cfg = _cfg(name, VARIANTS[variant], iterations=25, guesses=["warm", "coast", "brake"])
     assert native_solve_applies(dataclasses.replace(cfg, backend="native"), "cpu")
@@ -115,6 +115,36 @@ def test_solve_equals_the_autograd_solve(name, variant):
     assert torch.equal(da.converged, db.converged) and torch.equal(da.safety_intervened, db.safety_intervened)
     assert da.history.shape == db.history.shape
     assert torch.allclose(da.history, db.history, rtol=1e-10, atol=1e-8)
+    # what the native solve keeps of the best iterate = the torch objective evaluated at it
+    assert torch.allclose(a.states, b.states, rtol=0, atol=1e-9)
+    assert torch.allclose(da.total, db.total, rtol=1e-10, atol=1e-8)
+    assert da.terms.keys() == db.terms.keys()
+    for name in db.terms:
+        assert torch.allclose(da.terms[name], db.terms[name], rtol=1e-9, atol=1e-8), name
+    assert torch.allclose(da.risk, db.risk, rtol=1e-9, atol=1e-12)
+    assert torch.allclose(da.info_per_agent, db.info_per_agent, rtol=1e-9, atol=1e-10)
+    assert torch.allclose(da.constraint_violation, db.constraint_violation, rtol=1e-9, atol=1e-10)
+    assert torch.equal(da.safety_ok, db.safety_ok)
+
+
+@pytest.mark.parametrize("circles", [1, 2])
+def test_cc_mpc_with_binding_constraints_equals_the_autograd_solve(circles):
+    # a slower car ahead in the ego's lane and one beside it: the chance constraints bind, the
+    # multipliers grow every multiplier_every iterations and the best iterate restarts
+    s = lane_scene([(10.0, 0.0, 3.0), (4.0, 3.5, 8.0)], [(0.0, 0.0, 0.7), (-1.0, -0.5, 0.3)],
+                   ego=(0.0, 0.0, 0.0, 9.0), ref_speed=10.0, batch_size=2)
+    s.ego.state[1, 1] = 0.6  # the second scene a little off the lane centre
+    cfg = from_dict(PlannerConfig, {"name": "cc_mpc", "iterations": 30, "guesses": ["warm", "brake"],
+                                    "chance": {"circles": circles}})
+    a, b = _plan_both(cfg, (s.ego, s.reference, s.prediction))
+    da, db = a.diagnostics, b.diagnostics
+    assert bool((db.terms["chance"].abs() > 1e-6).all()), db.terms  # the augmented Lagrangian is at work
+    assert torch.allclose(a.controls, b.controls, rtol=0, atol=1e-9)
+    assert torch.equal(da.iterations, db.iterations) and torch.equal(da.converged, db.converged)
+    assert torch.allclose(da.history, db.history, rtol=1e-10, atol=1e-8)
+    for name in db.terms:
+        assert torch.allclose(da.terms[name], db.terms[name], rtol=1e-9, atol=1e-8), name
+    assert torch.allclose(da.constraint_violation, db.constraint_violation, rtol=1e-9, atol=1e-10)
 
 
 def test_stalled_rows_stop_and_report_converged_as_the_autograd_solve():
@@ -163,7 +193,6 @@ def test_a_row_with_nan_falls_back_as_with_the_autograd_solve():
 
 
 def test_what_keeps_the_torch_solve():
-    assert not native_solve_applies(PlannerConfig(name="cc_mpc"), "cpu")
     assert not native_solve_applies(PlannerConfig(name="probing", backend="torch"), "cpu")
     assert not native_solve_applies(PlannerConfig(name="probing", compile=True), "cpu")
     assert not native_solve_applies(from_dict(PlannerConfig, {"objective": {"info": {"variant": "expected"}}}), "cpu")

@@ -157,14 +157,15 @@ def chance_margins(ego_pos: Tensor, means: Tensor, covs: Tensor, probs: Tensor, 
         ego_dir = torch.stack([torch.cos(ego_heading), torch.sin(ego_heading)], dim=-1)  # (B, T, 2)
         agent_c, extra = agents if agents is not None else agent_circles(means, circles, length, width, r_safe)
         # every ego circle against every agent circle, one (B, N, K, T) pair at a time
-        # (measured: 1.5x faster than broadcasting a (..., C, C, 2) difference); the closest pair binds
-        g = None
+        # (measured: 1.5x faster than broadcasting a (..., C, C, 2) difference); the closest pair
+        # binds, the first of equal ones (min over a dim: side by side in a lane, front-front and
+        # back-back tie exactly, and the gradient goes to one pair, as in the native solve)
+        pairs = []
         for i in range(circles):
             ego_i = (ego_pos + off[i] * ego_dir)[:, None, None]  # (B, 1, 1, T, 2)
             for j in range(circles):
-                g_ij = _margin(ego_i - agent_c[..., j, :], cov, z)
-                g = g_ij if g is None else torch.minimum(g, g_ij)
-        g = g - r_safe - extra[..., 0, 0]
+                pairs.append(_margin(ego_i - agent_c[..., j, :], cov, z))
+        g = torch.stack(pairs).min(dim=0).values - r_safe - extra[..., 0, 0]
     else:
         g = _margin(ego_pos[:, None, None] - means, cov, z) - r_safe
     active = mask[:, :, None, None] & (probs > 0)[..., None]

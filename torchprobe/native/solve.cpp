@@ -1,14 +1,15 @@
 // The planner's whole Adam solve in one call (torch.ops.torchprobe.adam_solve):
 // every iteration of every row (scene x candidate reference x guess), each row
 // with its own forward and hand-derived backward of the objective
-//   a1 utility + a2 soft barrier - a3 sum_i Info^i + w footprint,
+//   a1 utility + a2 soft barrier - a3 sum_i Info^i + w footprint (+ CC-MPC's chance term),
 // the rollout's adjoint, the Adam step on z (u = c + h tanh z), and the stall test
 // and best iterate of Planner._solve. Rows run in parallel (at::parallel_for); a
 // scene's rows read its predictions and belief once, from scene-level tensors.
 // The autograd path (torchprobe/planner/adam.py, the terms in torchprobe/costs)
 // is the reference: tests/test_native_solve.py compares the two.
-// Not covered: CC-MPC's chance constraints and the "expected" information variant;
-// the planner keeps the torch solve for those.
+// CC-MPC's chance constraints (costs/chance.py) are an augmented Lagrangian whose
+// multipliers each row updates every few iterations, as Planner._solve does.
+// Not covered: the "expected" information variant; the planner keeps the torch solve for it.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -40,6 +41,12 @@ struct Problem {
   const bool* mask;
   const scalar_t *logits, *phi, *log_weights, *weights, *Ssum, *Cbar;  // null without the information term
   const scalar_t *middle, *tangent, *screen2, *extra, *guarded, *at, *velocity, *offsets;  // null without footprint
+  // CC-MPC (null without): the agents' circle centres (S, N, K, T, Cc, 2), the pair distance
+  // added where a heading is unknown (S, N, K, T), the covariance entries c00, c01, c11
+  // (3, S, N, K, T), the ego's circle offsets (Cc)
+  const scalar_t *c_centres, *c_extra, *c_cov, *c_offsets;
+  int64_t c_circles, c_every;
+  scalar_t c_z, c_r_safe, c_rho;
   std::vector<int64_t> steps;
   int64_t plane;
   FootConsts<scalar_t> foot;
@@ -52,14 +59,21 @@ template <typename scalar_t>
 struct Work {
   // tz: tanh z (T, 2); trig: cos and sin of each state's heading (T+1, 2); ref_trig: the
   // reference's (T, 2) for the row ref_row, which stays the same over its iterations
+  // lam, g: the chance term's multipliers and margins (N, K, T), the row's own
   std::vector<scalar_t> u, tz, x, trig, ref_trig, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, scratch, gk,
-      gd, dd, dth;
+      gd, dd, dth, lam, g;
   std::vector<char> clamp;
+  // the latest evaluation's unweighted terms (utility, safety, information, footprint, chance),
+  // largest chance-constraint violation and Info^i per agent (N): what the planner reports
+  scalar_t terms[5], violation;
+  std::vector<scalar_t> info;
   int64_t ref_row = -1;
   Work(const Problem<scalar_t>& p)
       : u(p.T * 2), tz(p.T * 2), x((p.T + 1) * 4), trig((p.T + 1) * 2), ref_trig(p.T * 2), G(p.T * 4), Gu(p.T * 2),
         gpos(p.T * 2), gfoot(p.T * 4), risk(p.N * p.K * p.T), riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M),
-        qq(p.K * p.M), scratch(3 * p.M), gk(p.K), gd(p.K), dd(p.K * p.T), dth(p.K * p.T), clamp(p.T) {}
+        qq(p.K * p.M), scratch(3 * p.M), gk(p.K), gd(p.K), dd(p.K * p.T), dth(p.K * p.T),
+        lam(p.c_centres ? p.N * p.K * p.T : 0), g(p.c_centres ? p.N * p.K * p.T : 0), clamp(p.T),
+        terms{0, 0, 0, 0, 0}, violation(0), info(p.N) {}
 };
 
 // a - 2 pi round(a / 2 pi): the heading error in [-pi, pi], as atan2(sin a, cos a) (tracking.wrap_angle)
@@ -67,6 +81,63 @@ template <typename scalar_t>
 inline scalar_t wrap_angle(scalar_t a) {
   const scalar_t two_pi = scalar_t(6.283185307179586476925286766559);
   return a - two_pi * std::floor(a / two_pi + scalar_t(0.5));
+}
+
+// CC-MPC's chance term of the plan x (T+1, 4), trig its headings' cos and sin, against scene
+// s (chance.chance_margins, costs/chance.py): per agent mode and step the margin g, the
+// smallest over pairs of circles of |ego circle - agent circle| - z |C^1/2 a| (a their
+// unit vector, the spread held constant as in chance._margin), less r_safe and the extra
+// pair distance; the value sum (relu(lam - rho g)^2 - lam^2) / (2 rho) over the modes with
+// p_k > 0 of real agents. Writes w.g and w.violation, adds the gradient to w.G; returns it.
+template <typename scalar_t>
+scalar_t chance_term(const Problem<scalar_t>& p, int64_t s, const scalar_t* x, const scalar_t* cs,
+                     Work<scalar_t>& w) {
+  const int64_t N = p.N, K = p.K, T = p.T, Cc = p.c_circles, NKT = N * K * T, plane = p.S * NKT;
+  const scalar_t inactive = scalar_t(1e6);  // chance.INACTIVE
+  scalar_t acc = 0, worst = 0;
+  for (int64_t nk = 0; nk < N * K; ++nk) {
+    const int64_t e0 = s * NKT + nk * T;
+    const bool live = p.mask[s * N + nk / K] && p.probs[s * N * K + nk] > 0;
+    for (int64_t t = 0; t < T; ++t) {
+      scalar_t* gt = w.g.data() + nk * T + t;
+      if (!live) {
+        *gt = inactive;
+        continue;
+      }
+      const int64_t e = e0 + t;
+      const scalar_t* st = x + (t + 1) * 4;
+      const scalar_t c = cs[(t + 1) * 2], sn = cs[(t + 1) * 2 + 1];
+      const scalar_t c00 = p.c_cov[e], c01 = p.c_cov[plane + e], c11 = p.c_cov[2 * plane + e];
+      const scalar_t* ac = p.c_centres + e * Cc * 2;
+      // the closest pair binds (the first of equal ones)
+      scalar_t best = std::numeric_limits<scalar_t>::infinity(), bx = 0, by = 0, bd = 1, bo = 0;
+      for (int64_t i = 0; i < Cc; ++i) {
+        const scalar_t ex = st[0] + p.c_offsets[i] * c, ey = st[1] + p.c_offsets[i] * sn;
+        for (int64_t j = 0; j < Cc; ++j) {
+          const scalar_t dx = ex - ac[j * 2], dy = ey - ac[j * 2 + 1];
+          const scalar_t d = std::sqrt(std::max(dx * dx + dy * dy, scalar_t(1e-12)));
+          const scalar_t a0 = dx / d, a1 = dy / d;
+          const scalar_t quad = a0 * a0 * c00 + scalar_t(2) * a0 * a1 * c01 + a1 * a1 * c11;
+          const scalar_t m = d - p.c_z * std::sqrt(std::max(quad, scalar_t(0)));
+          if (m < best) { best = m; bx = dx; by = dy; bd = d; bo = p.c_offsets[i]; }
+        }
+      }
+      const scalar_t gv = best - p.c_r_safe - p.c_extra[e];
+      *gt = gv;
+      worst = std::max(worst, -gv);
+      const scalar_t lam = w.lam[nk * T + t], hinge = std::max(lam - p.c_rho * gv, scalar_t(0));
+      acc += (hinge * hinge - lam * lam) / (scalar_t(2) * p.c_rho);
+      if (hinge == 0) continue;
+      // d value / d g = -hinge; d g / d ego circle = a; the circle moves with the heading
+      const scalar_t gx = -hinge * bx / bd, gy = -hinge * by / bd;
+      scalar_t* G = w.G.data() + t * 4;
+      G[0] += gx;
+      G[1] += gy;
+      G[2] += bo * (gy * c - gx * sn);
+    }
+  }
+  w.violation = worst;
+  return acc;
 }
 
 // f(z) of row `row` and its gradient with respect to z (T, 2) into gz; returns f.
@@ -101,6 +172,9 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
   std::fill(w.Gu.begin(), w.Gu.end(), scalar_t(0));
   const scalar_t* ref = p.reference + row * (T + 1) * 4;
   scalar_t f = 0;
+  for (scalar_t& v : w.terms) v = 0;
+  w.violation = 0;
+  std::fill(w.info.begin(), w.info.end(), scalar_t(0));
   if (p.a1 != 0) {  // utility (tracking.py)
     if (p.reference_frame && w.ref_row != row) {
       for (int64_t t = 1; t <= T; ++t) {
@@ -137,6 +211,7 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       w.Gu[t * 2 + 1] += p.a1 * 2 * p.r[1] * om;
     }
     f += p.a1 * acc;
+    w.terms[0] = acc;
   }
   const int64_t NKT = N * K * T;
   if (p.a2 != 0 || p.a3 != 0) {  // the soft barrier, and the risk the information term's cutoff reads
@@ -152,6 +227,7 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
     const scalar_t cost = torchprobe_native::soft_barrier_row<scalar_t>(
         x + 4, 4, rp, p.means + s * NKT * 2, p.prec + s * NKT * 4, p.bures2 + s * NKT, p.probs + s * N * K,
         p.mask + s * N, N, K, T, p.risk_alpha, p.L, p.beta, w.risk.data(), w.gpos.data(), 2);
+    w.terms[1] = cost;
     if (p.a2 != 0) {
       f += p.a2 * cost;
       for (int64_t t = 0; t < T; ++t) {
@@ -195,7 +271,11 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       torchprobe_native::kl_agent<scalar_t>(w.dist.data(), p.logits + sn * K * M, p.phi + sn * M,
                                             p.log_weights + sn * M, p.weights + sn * M, p.Ssum + sn * K, p.Cbar[sn], K,
                                             M, w.kl.data(), w.pi.data(), w.qq.data(), w.scratch.data());
-      for (int64_t k = 0; k < K; ++k) f += w.gk[k] * w.kl[k];
+      for (int64_t k = 0; k < K; ++k) {
+        f += w.gk[k] * w.kl[k];
+        w.info[n] += w.gk[k] != 0 ? w.kl[k] / scalar_t(K) : scalar_t(0);
+      }
+      w.terms[2] -= w.info[n];
       torchprobe_native::kl_agent_backward<scalar_t>(w.gk.data(), w.pi.data(), w.qq.data(), p.phi + sn * M,
                                                      p.weights + sn * M, p.Cbar[sn], K, M, w.gd.data(), w.scratch.data());
       for (int64_t k = 0; k < K; ++k) {  // d dist_k / d ego_t = sech^2(d / d_max) (ego - mu) / d
@@ -219,8 +299,11 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
         p.guarded + s * N * K, St ? p.at + s * N * K * St * 2 : nullptr,
         St ? p.velocity + s * N * K * St * 2 : nullptr, p.offsets, p.steps, N, K, T, p.C, k, w.gfoot.data(), cs + 2);
     f += p.w_foot * cost;
+    w.terms[3] = cost;
     for (int64_t i = 0; i < T * 4; ++i) w.G[i] += p.w_foot * w.gfoot[i];
   }
+  if (p.c_centres != nullptr) w.terms[4] = chance_term(p, s, x, cs, w);
+  f += w.terms[4];
   // the rollout's adjoint: lam = dF/d state_t, from t = T down to 1; the controls' gradient on the way
   scalar_t lx = 0, ly = 0, lth = 0, lv = 0;
   for (int64_t t = T - 1; t >= 0; --t) {
@@ -244,9 +327,55 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
   return f;
 }
 
+// What the planner reads of each row's best iterate besides its controls and objective:
+// states (R, T+1, 4), the unweighted terms (R, 5), risk (R, N, K, T), Info^i (R, N), the
+// largest chance-constraint violation (R,).
+template <typename scalar_t>
+struct BestValues {
+  scalar_t *states, *terms, *risk, *info, *violation;
+  // NaN until the row has a finite evaluation
+  void clear(const Problem<scalar_t>& p, int64_t row) const {
+    const scalar_t nan = std::numeric_limits<scalar_t>::quiet_NaN();
+    std::fill(states + row * (p.T + 1) * 4, states + (row + 1) * (p.T + 1) * 4, nan);
+    std::fill(terms + row * 5, terms + (row + 1) * 5, nan);
+    std::fill(risk + row * p.N * p.K * p.T, risk + (row + 1) * p.N * p.K * p.T, nan);
+    std::fill(info + row * p.N, info + (row + 1) * p.N, nan);
+    violation[row] = nan;
+  }
+  void keep(const Problem<scalar_t>& p, int64_t row, const Work<scalar_t>& w) const {
+    std::copy(w.x.begin(), w.x.end(), states + row * (p.T + 1) * 4);
+    std::copy(w.terms, w.terms + 5, terms + row * 5);
+    std::copy(w.risk.begin(), w.risk.end(), risk + row * p.N * p.K * p.T);
+    std::copy(w.info.begin(), w.info.end(), info + row * p.N);
+    violation[row] = w.violation;
+  }
+  // without the soft barrier and the information term the evaluations skip the risk:
+  // the kept plan's, once (mode_risk along it, or along the reference)
+  void risk_of_kept(const Problem<scalar_t>& p, int64_t row, Work<scalar_t>& w) const {
+    if (p.a2 != 0 || p.a3 != 0) return;
+    const int64_t T = p.T, NKT = p.N * p.K * p.T, s = row / p.per;
+    const scalar_t* xs = states + row * (T + 1) * 4;
+    if (!std::isfinite(xs[4])) return;  // no finite evaluation: stays NaN
+    const scalar_t* rp = nullptr;
+    if (p.risk_on_reference) {
+      const scalar_t* ref = p.reference + row * (T + 1) * 4;
+      for (int64_t t = 0; t < T; ++t) {
+        w.riskpos[t * 2] = ref[(t + 1) * 4];
+        w.riskpos[t * 2 + 1] = ref[(t + 1) * 4 + 1];
+      }
+      rp = w.riskpos.data();
+    }
+    std::fill(w.gpos.begin(), w.gpos.end(), scalar_t(0));
+    torchprobe_native::soft_barrier_row<scalar_t>(xs + 4, 4, rp, p.means + s * NKT * 2, p.prec + s * NKT * 4,
+                                                  p.bures2 + s * NKT, p.probs + s * p.N * p.K, p.mask + s * p.N,
+                                                  p.N, p.K, T, p.risk_alpha, p.L, p.beta,
+                                                  risk + row * NKT, w.gpos.data(), 2);
+  }
+};
+
 template <typename scalar_t>
 void solve_rows(const Problem<scalar_t>& p, scalar_t* best_u, scalar_t* best_f, int64_t* iters, bool* converged,
-                scalar_t* history) {
+                scalar_t* history, const BestValues<scalar_t>& kept) {
   const int64_t T = p.T, I = p.iterations, n = T * 2;
   at::parallel_for(0, p.R, 1, [&](int64_t r0, int64_t r1) {
     Work<scalar_t> w(p);
@@ -257,6 +386,8 @@ void solve_rows(const Problem<scalar_t>& p, scalar_t* best_u, scalar_t* best_f, 
       std::fill(v.begin(), v.end(), scalar_t(0));
       scalar_t* bu = best_u + row * n;
       std::copy(p.u0 + row * n, p.u0 + (row + 1) * n, bu);
+      kept.clear(p, row);
+      std::fill(w.lam.begin(), w.lam.end(), scalar_t(0));
       scalar_t best = std::numeric_limits<scalar_t>::infinity(), prev = best;
       int64_t stall = 0, count = 0;
       bool active = true, finite = true;
@@ -268,6 +399,7 @@ void solve_rows(const Problem<scalar_t>& p, scalar_t* best_u, scalar_t* best_f, 
           if (finite && f < best) {
             best = f;
             for (int64_t i = 0; i < n; ++i) bu[i] = w.u[i];
+            kept.keep(p, row, w);
           }
           const scalar_t rel = (prev - f) / std::max(std::abs(prev), scalar_t(1));
           stall = std::abs(rel) < p.tol ? stall + 1 : 0;  // NaN (the first iteration) is no stall
@@ -286,6 +418,14 @@ void solve_rows(const Problem<scalar_t>& p, scalar_t* best_u, scalar_t* best_f, 
           }
         }
         history[it * p.R + row] = best;
+        if (active && p.c_centres != nullptr && (it + 1) % p.c_every == 0) {
+          // lam <- max(0, lam - rho g) at this iteration's plan; the objective changed, so the
+          // best iterate and the stall test start over under it
+          for (size_t i = 0; i < w.lam.size(); ++i) w.lam[i] = std::max(w.lam[i] - p.c_rho * w.g[i], scalar_t(0));
+          best = std::numeric_limits<scalar_t>::infinity();
+          prev = best;
+          stall = 0;
+        }
       }
       // the last update was never scored; nor, where its gradient was not finite, the last iterate
       if (active || !finite) {
@@ -293,8 +433,10 @@ void solve_rows(const Problem<scalar_t>& p, scalar_t* best_u, scalar_t* best_f, 
         if (std::isfinite(f) && f < best) {
           best = f;
           for (int64_t i = 0; i < n; ++i) bu[i] = w.u[i];
+          kept.keep(p, row, w);
         }
       }
+      kept.risk_of_kept(p, row, w);
       best_f[row] = best;
       iters[row] = count;
       converged[row] = stall >= p.patience;
@@ -304,10 +446,10 @@ void solve_rows(const Problem<scalar_t>& p, scalar_t* best_u, scalar_t* best_f, 
 
 // The operators' inputs, checked and converted to one dtype, contiguous.
 struct Inputs {
-  at::Tensor st, z, u, ref, mu, P, b2, pr, msk, lg, ph, lw, wts, Sk, Cb, md, tg, sc, ex, gd, off, a, v;
+  at::Tensor st, z, u, ref, mu, P, b2, pr, msk, lg, ph, lw, wts, Sk, Cb, md, tg, sc, ex, gd, off, a, v, cc, cx, cv, co;
   int64_t R = 0, S = 0, per = 1, N = 0, K = 0, T = 0, M = 0, C = 0, first_free = 0;
   std::vector<int64_t> steps, ints;
-  std::vector<double> fc, consts;
+  std::vector<double> fc, consts, chance;
   bool info = false, foot = false;
 };
 
@@ -321,7 +463,9 @@ Inputs prepare(const at::Tensor& state0, const at::Tensor& z0, const at::Tensor&
                const c10::optional<at::Tensor>& guarded, const c10::optional<at::Tensor>& at_,
                const c10::optional<at::Tensor>& velocity, const c10::optional<at::Tensor>& offsets,
                at::IntArrayRef steps, at::ArrayRef<double> foot_consts, int64_t first_free,
-               at::ArrayRef<double> consts, at::IntArrayRef ints) {
+               at::ArrayRef<double> consts, at::IntArrayRef ints, const c10::optional<at::Tensor>& chance_centres,
+               const c10::optional<at::Tensor>& chance_extra, const c10::optional<at::Tensor>& chance_cov,
+               const c10::optional<at::Tensor>& chance_offsets, at::ArrayRef<double> chance_consts) {
   Inputs in;
   TORCH_CHECK(state0.device().is_cpu(), "adam_solve: the native solve runs on the CPU, got ", state0.device());
   TORCH_CHECK(z0.dim() == 3 && z0.size(2) == 2, "adam_solve: z0 must be (R, T, 2), got ", z0.sizes());
@@ -376,6 +520,16 @@ Inputs prepare(const at::Tensor& state0, const at::Tensor& z0, const at::Tensor&
   } else {
     in.steps.clear();
   }
+  in.cc = oc(chance_centres); in.cx = oc(chance_extra); in.cv = oc(chance_cov); in.co = oc(chance_offsets);
+  if (in.cc.defined()) {
+    TORCH_CHECK(in.cc.dim() == 6 && in.cc.size(0) == S && in.cc.size(1) == N && in.cc.size(2) == K &&
+                    in.cc.size(3) == T && in.cc.size(5) == 2 && in.cx.numel() == S * N * K * T &&
+                    in.cv.numel() == 3 * S * N * K * T && in.co.defined() && in.co.numel() == in.cc.size(4) &&
+                    chance_consts.size() == 4 && chance_consts[3] >= 1,
+                "adam_solve: chance centres (S, N, K, T, Cc, 2), extra (S, N, K, T), cov (3, S, N, K, T), "
+                "offsets (Cc) and 4 chance constants (z, r_safe, rho, every) expected");
+    in.chance.assign(chance_consts.begin(), chance_consts.end());
+  }
   in.fc.assign(foot_consts.begin(), foot_consts.end());
   if (in.fc.size() < 8) in.fc.resize(8, 1.0);
   in.first_free = first_free;
@@ -400,6 +554,12 @@ Problem<scalar_t> problem(const Inputs& in) {
   p.guarded = ptr(in.gd); p.offsets = ptr(in.off); p.at = ptr(in.a); p.velocity = ptr(in.v);
   p.steps = in.steps;
   p.plane = in.S * in.N * in.K * in.T;
+  p.c_centres = ptr(in.cc); p.c_extra = ptr(in.cx); p.c_cov = ptr(in.cv); p.c_offsets = ptr(in.co);
+  p.c_circles = in.cc.defined() ? in.cc.size(4) : 0;
+  p.c_z = in.chance.empty() ? 0 : in.chance[0];
+  p.c_r_safe = in.chance.empty() ? 0 : in.chance[1];
+  p.c_rho = in.chance.empty() ? 1 : in.chance[2];
+  p.c_every = in.chance.empty() ? 1 : static_cast<int64_t>(in.chance[3]);
   p.foot = FootConsts<scalar_t>(in.fc, in.first_free);
   // consts: dt, a1, a2, a3, risk alpha, L, beta, d_max, tau, lr, tol, footprint weight, the controls'
   // centres (2) and half-widths (2), Q's diagonal (4), R's (2)
@@ -425,10 +585,14 @@ Problem<scalar_t> problem(const Inputs& in) {
       const c10::optional<at::Tensor> &extra, const c10::optional<at::Tensor> &guarded,                             \
       const c10::optional<at::Tensor> &at_, const c10::optional<at::Tensor> &velocity,                              \
       const c10::optional<at::Tensor> &offsets, at::IntArrayRef steps, at::ArrayRef<double> foot_consts,            \
-      int64_t first_free, at::ArrayRef<double> consts, at::IntArrayRef ints
+      int64_t first_free, at::ArrayRef<double> consts, at::IntArrayRef ints,                                        \
+      const c10::optional<at::Tensor> &chance_centres, const c10::optional<at::Tensor> &chance_extra,                \
+      const c10::optional<at::Tensor> &chance_cov, const c10::optional<at::Tensor> &chance_offsets,                  \
+      at::ArrayRef<double> chance_consts
 #define TORCHPROBE_SOLVE_NAMES                                                                                 \
   state0, z0, u0, reference, per, means, prec, bures2, probs, mask, logits, phi, log_weights, Ssum, Cbar, middle, \
-      tangent, screen2, extra, guarded, at_, velocity, offsets, steps, foot_consts, first_free, consts, ints
+      tangent, screen2, extra, guarded, at_, velocity, offsets, steps, foot_consts, first_free, consts, ints,     \
+      chance_centres, chance_extra, chance_cov, chance_offsets, chance_consts
 
 std::vector<at::Tensor> adam_solve(TORCHPROBE_SOLVE_ARGS) {
   const Inputs in = prepare(TORCHPROBE_SOLVE_NAMES);
@@ -438,11 +602,18 @@ std::vector<at::Tensor> adam_solve(TORCHPROBE_SOLVE_ARGS) {
   auto iters = at::empty({in.R}, o.dtype(at::kLong));
   auto converged = at::empty({in.R}, o.dtype(at::kBool));
   auto history = at::empty({in.ints[0], in.R}, o);
+  auto states = at::empty({in.R, in.T + 1, 4}, o);
+  auto terms = at::empty({in.R, 5}, o);
+  auto risk = at::empty({in.R, in.N, in.K, in.T}, o);
+  auto info = at::empty({in.R, in.N}, o);
+  auto violation = at::empty({in.R}, o);
   AT_DISPATCH_FLOATING_TYPES(in.z.scalar_type(), "adam_solve", [&] {
+    const BestValues<scalar_t> kept{states.data_ptr<scalar_t>(), terms.data_ptr<scalar_t>(), risk.data_ptr<scalar_t>(),
+                                    info.data_ptr<scalar_t>(), violation.data_ptr<scalar_t>()};
     solve_rows<scalar_t>(problem<scalar_t>(in), best_u.data_ptr<scalar_t>(), best_f.data_ptr<scalar_t>(),
-                         iters.data_ptr<int64_t>(), converged.data_ptr<bool>(), history.data_ptr<scalar_t>());
+                         iters.data_ptr<int64_t>(), converged.data_ptr<bool>(), history.data_ptr<scalar_t>(), kept);
   });
-  return {best_u, best_f, iters, converged, history};
+  return {best_u, best_f, iters, converged, history, states, terms, risk, info, violation};
 }
 
 // The objective (R,) at z0 and its gradient with respect to z0 (R, T, 2), row by row: what
@@ -466,19 +637,24 @@ std::vector<at::Tensor> adam_objective(TORCHPROBE_SOLVE_ARGS) {
 }  // namespace
 
 // torch.ops.torchprobe.adam_solve: best controls (R, T, 2), best objective (R,), iterations (R,),
-// converged (R,), history (iterations, R). Registered for the CPU only; a CUDA kernel would
+// converged (R,), history (iterations, R), and at the best iterate the states (R, T+1, 4), the
+// unweighted terms (R, 5: utility, safety, information, footprint, chance), risk (R, N, K, T),
+// Info^i (R, N) and the largest chance-constraint violation (R,); NaN for a row without a
+// finite evaluation. Registered for the CPU only; a CUDA kernel would
 // register under the same schema.
 TORCH_LIBRARY_FRAGMENT(torchprobe, m) {
   m.def("adam_solve(Tensor state0, Tensor z0, Tensor u0, Tensor reference, int per, Tensor means, Tensor prec, "
         "Tensor bures2, Tensor probs, Tensor mask, Tensor? logits, Tensor? phi, Tensor? log_weights, Tensor? Ssum, "
         "Tensor? Cbar, Tensor? middle, Tensor? tangent, Tensor? screen2, Tensor? extra, Tensor? guarded, "
         "Tensor? at, Tensor? velocity, Tensor? offsets, int[] steps, float[] foot_consts, int first_free, "
-        "float[] consts, int[] ints) -> Tensor[]");
+        "float[] consts, int[] ints, Tensor? chance_centres, Tensor? chance_extra, Tensor? chance_cov, "
+        "Tensor? chance_offsets, float[] chance_consts) -> Tensor[]");
   m.def("adam_objective(Tensor state0, Tensor z0, Tensor u0, Tensor reference, int per, Tensor means, Tensor prec, "
         "Tensor bures2, Tensor probs, Tensor mask, Tensor? logits, Tensor? phi, Tensor? log_weights, Tensor? Ssum, "
         "Tensor? Cbar, Tensor? middle, Tensor? tangent, Tensor? screen2, Tensor? extra, Tensor? guarded, "
         "Tensor? at, Tensor? velocity, Tensor? offsets, int[] steps, float[] foot_consts, int first_free, "
-        "float[] consts, int[] ints) -> Tensor[]");
+        "float[] consts, int[] ints, Tensor? chance_centres, Tensor? chance_extra, Tensor? chance_cov, "
+        "Tensor? chance_offsets, float[] chance_consts) -> Tensor[]");
 }
 
 TORCH_LIBRARY_IMPL(torchprobe, CPU, m) {

@@ -26,6 +26,7 @@ from .fallback import braking_plan, escape_plan, fallback_accels
 from .guesses import initial_guesses
 from .inputs import check_plan_inputs
 from .native_solve import native_solve, native_solve_applies
+from .row_values import RowValues
 from .squash import centre_half, squash, unsquash
 
 Tensor = torch.Tensor
@@ -149,7 +150,8 @@ class Planner:
         B, C = reference.shape[:2]
         use_belief = oc.alpha3 > 0
         if validate:
-            check_plan_inputs(ego, reference, prediction, belief, agents, warm_start, candidate_cost, candidate_probs)
+            check_plan_inputs(ego, reference, prediction, belief, agents, warm_start, candidate_cost, candidate_probs,
+                              native=resolve(cfg.backend, reference.device))
         # check_plan_inputs covered everything prepare_scene would validate
         scene = prepare_scene(ego, reference[:, 0], prediction, oc,
                               belief if use_belief else None, agents if use_belief else None, validate=False)
@@ -163,21 +165,27 @@ class Planner:
         if candidate_probs is not None:
             N, K = prediction.num_agents, prediction.num_modes
             solved = with_mode_probs(repeat_scene(scene, C), candidate_probs.reshape(B * C, N, K).to(dtype))
-        rows = repeat_scene(solved, B * C * G // solved.batch_size)
-        rows = with_reference(rows, reference.repeat_interleave(G, dim=1).reshape(B * C * G, T + 1, 4))
+        per = B * C * G // solved.batch_size
+        ref_rows = reference.repeat_interleave(G, dim=1).reshape(B * C * G, T + 1, 4)
         u0 = initial_guesses(cfg.guesses, warm_start, B, T, cfg.accel_bounds, cfg.yaw_rate_bounds, dtype, device)
         u0 = u0[:, None].expand(B, C, G, T, 2).reshape(B * C * G, T, 2)
 
         bounds = torch.tensor([cfg.accel_bounds, cfg.yaw_rate_bounds], dtype=dtype, device=device)
         if native_solve_applies(cfg, device):  # the whole solve in one C++ call; _solve is its reference
-            best_u, _, iters, converged, history, aux = native_solve(cfg, solved, rows, u0, bounds)
+            # the native solve reads the scene-level tensors: only the rows' starts and references are its own
+            names = tuple(t.name for t in self.objective.terms if t.weight != 0.0)
+            best_u, iters, converged, history, aux, final = native_solve(
+                cfg, solved, solved.state0.repeat_interleave(per, dim=0), ref_rows, u0, bounds, names)
+            rows = None
         else:
+            rows = with_reference(repeat_scene(solved, per), ref_rows)
             best_u, _, iters, converged, history, aux = self._solve(rows, u0, bounds)
+            with torch.no_grad():
+                final = RowValues.from_objective(self.objective(rows, best_u, aux))
 
         with torch.no_grad():
-            final = self.objective(rows, best_u, aux)
             score = final.total.clone()
-            viol = final.evaluation.diagnostics.get("constraint_violation")
+            viol = final.violation
             if viol is not None:
                 # prefer feasible plans; among infeasible ones, the least violating
                 score = score + 1e6 * viol
@@ -186,19 +194,17 @@ class Planner:
             score = torch.where(torch.isfinite(score), score, torch.full_like(score, math.inf))
             brake = -cfg.accel_bounds[0]
             if cfg.safety.enabled:  # a row that fails the final check is never chosen
-                score, row_ok, row_margin, rejected = self._safe_scores(score, final.evaluation.states, rows, aux, B)
+                score, row_ok, row_margin, rejected = self._safe_scores(score, final.states, rows, aux, B, oc.dt)
             chosen = score.view(B, C * G).argmin(dim=1)
             cand_scores = score.view(B, C, G).amin(dim=2)
             pick = torch.arange(B, device=device) * (C * G) + chosen
 
             controls = best_u[pick]
-            states = final.evaluation.states[pick]
+            states = final.states[pick]
             total = final.total[pick]
             terms = {k: v[pick] for k, v in final.terms.items()}
-            diag = final.evaluation.diagnostics
-            N = prediction.num_agents
-            info = diag["info_per_agent"][pick] if "info_per_agent" in diag else torch.zeros(B, N, dtype=dtype, device=device)
-            risk = final.evaluation.risk[pick]
+            info = final.info_per_agent[pick]
+            risk = final.risk[pick]
             violation = viol[pick] if viol is not None else torch.zeros(B, dtype=dtype, device=device)
 
             bad = ~(torch.isfinite(controls).flatten(1).all(1) & torch.isfinite(states).flatten(1).all(1)
@@ -226,18 +232,22 @@ class Planner:
             candidate_scores=cand_scores, safety_intervened=intervened, safety_rejected=rejected, safety_ok=ok,
             safety_margin=margin))
 
-    def _safe_scores(self, score: Tensor, states: Tensor, rows: PreparedScene, aux: dict, B: int):
+    def _safe_scores(self, score: Tensor, states: Tensor, rows: Optional[PreparedScene], aux: dict, B: int,
+                     dt: float):
         """The final check of every row, in one call. Returns the scores with the failing
         rows set to inf, ok (R,), margin (R,) and per scene the number of rows that
-        failed (B,)."""
-        cfg, dt = self.cfg, rows.cfg.dt
-        p = rows.prediction
+        failed (B,). The agents' bodies and guarded modes per row come from the solve's
+        ``aux`` where it left them (the native solve always does), else from ``rows``."""
+        cfg = self.cfg
         native = resolve(cfg.backend, states.device)
         bodies = aux.get("safety_bodies")
         if bodies is None:
-            bodies = agent_bodies(p.means, cfg.safety, dt, native)
+            bodies = agent_bodies(rows.prediction.means, cfg.safety, dt, native)
         static = aux.get("safety_static")  # the footprint term's, where it ran
-        guarded = static[1] > 0 if static is not None else guarded_modes(p.probs, p.mask, cfg.safety.prob_floor)
+        if static is not None:
+            guarded = static[1] > 0
+        else:
+            guarded = guarded_modes(rows.prediction.probs, rows.prediction.mask, cfg.safety.prob_floor)
         res = check_bodies(states, bodies, guarded, cfg.safety, -cfg.accel_bounds[0], dt, native)
         failed = ~res.ok
         return score.masked_fill(failed, math.inf), res.ok, res.min_margin, failed.view(B, -1).sum(1)
@@ -354,13 +364,15 @@ class Planner:
                 v = torch.where(act, v_new, v)
                 z = torch.where(act, z_new, z)
                 if chance and (it + 1) % cfg.chance.multiplier_every == 0:
+                    # the rows still iterating: a frozen row keeps its multipliers and best iterate
                     g_c = self._chance_margins(rows, u, aux)
                     lam = aux.get("multipliers", torch.zeros_like(g_c))
-                    aux["multipliers"] = torch.relu(lam - cfg.chance.penalty * g_c)
+                    aux["multipliers"] = torch.where(active[:, None, None, None],
+                                                     torch.relu(lam - cfg.chance.penalty * g_c), lam)
                     # the objective changed: restart best-iterate tracking under it
-                    best_f = torch.full_like(best_f, math.inf)
-                    prev_f = torch.full_like(prev_f, math.inf)
-                    stall = torch.zeros_like(stall)
+                    best_f = torch.where(active, math.inf, best_f)
+                    prev_f = torch.where(active, math.inf, prev_f)
+                    stall = torch.where(active, 0, stall)
                 if not bool(active.any()):
                     break
         converged = stall >= cfg.patience

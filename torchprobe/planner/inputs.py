@@ -11,8 +11,9 @@ from typing import Optional
 import torch
 
 from ..behaviour import NUM_FEATURES
-from ..types import (AgentReference, EgoState, GaussianMixture, ParticleBelief, _check_finite, _check_magnitude,
-                     _check_probability_rows, _check_tensor, _shape, check_consistent)
+from ..types import (MAX_ABS, PROB_ATOL, SYM_RTOL, AgentReference, EgoState, GaussianMixture, ParticleBelief,
+                     _check_finite, _check_magnitude, _check_probability_rows, _check_tensor, _shape,
+                     check_consistent)
 
 Tensor = torch.Tensor
 
@@ -25,8 +26,12 @@ def _expect(name: str, value, cls) -> None:
 def check_plan_inputs(ego: EgoState, reference: Tensor, prediction: GaussianMixture,
                       belief: Optional[ParticleBelief] = None, agents: Optional[AgentReference] = None,
                       warm_start: Optional[Tensor] = None, candidate_cost: Optional[Tensor] = None,
-                      candidate_probs: Optional[Tensor] = None) -> None:
+                      candidate_probs: Optional[Tensor] = None, native: bool = False) -> None:
     """Raise ``ValueError`` naming the field unless the inputs fit together.
+
+    With ``native`` (the native kernels loaded) well-formed CPU inputs are first read
+    in one C++ pass (``plan_inputs_ok``, stricter than the checks below near their
+    tolerances); only where it finds something do the checks below run and name it.
 
     Args:
         ego: EgoState (B, 4).
@@ -43,6 +48,15 @@ def check_plan_inputs(ego: EgoState, reference: Tensor, prediction: GaussianMixt
     device across all inputs but ``candidate_cost``, the batch size B, the agent count N and the horizon T
     everywhere, the behaviour dimension D against the reward model's.
     """
+    if native and _well_formed(ego, reference, prediction, belief, agents, warm_start, candidate_cost,
+                               candidate_probs):
+        b, a = belief, agents
+        if torch.ops.torchprobe.plan_inputs_ok(
+                ego.state, reference, prediction.means, prediction.covs, prediction.probs, prediction.mask,
+                None if b is None else b.particles, None if b is None else b.log_weights,
+                None if a is None else a.speed, None if a is None else a.path, warm_start, candidate_cost,
+                candidate_probs, MAX_ABS, PROB_ATOL, SYM_RTOL):
+            return
     _expect("ego", ego, EgoState)
     _expect("prediction", prediction, GaussianMixture)
     ego.validate()
@@ -85,6 +99,49 @@ def check_plan_inputs(ego: EgoState, reference: Tensor, prediction: GaussianMixt
         "agents.speed": None if agents is None else agents.speed,
         "warm_start": warm_start, "candidate_probs": candidate_probs,
     })  # candidate_cost is not: a ranking, converted to the scores' dtype and device
+
+
+def _well_formed(ego, reference, prediction, belief, agents, warm_start, candidate_cost, candidate_probs) -> bool:
+    """Whether every input has the type, shape, dtype and device the checks below
+    require, with all floating tensors on the CPU (what ``plan_inputs_ok`` reads);
+    never raises: anything else goes to the checks that name it."""
+    if not (isinstance(ego, EgoState) and isinstance(prediction, GaussianMixture) and isinstance(reference, Tensor)):
+        return False
+    p = prediction
+    m = p.means
+    if not (isinstance(m, Tensor) and m.dim() == 5 and m.shape[-1] == 2 and m.dtype in (torch.float32, torch.float64)
+            and m.device.type == "cpu"):
+        return False
+    B, N, K, T, _ = m.shape
+    dt, dev = m.dtype, m.device
+
+    def fits(t, shape) -> bool:
+        return isinstance(t, Tensor) and t.dtype == dt and t.device == dev and tuple(t.shape) == shape
+
+    C = reference.shape[1] if reference.dim() == 4 else 0
+    if not (C >= 1 and fits(ego.state, (B, 4)) and fits(reference, (B, C, T + 1, 4))
+            and fits(p.covs, (B, N, K, T, 2, 2)) and fits(p.probs, (B, N, K))):
+        return False
+    if not (isinstance(p.mask, Tensor) and p.mask.dtype == torch.bool and p.mask.device == dev
+            and tuple(p.mask.shape) == (B, N)):
+        return False
+    if belief is not None:
+        if not (isinstance(belief, ParticleBelief) and isinstance(belief.particles, Tensor)
+                and belief.particles.dim() == 4):
+            return False
+        M = belief.particles.shape[2]
+        if not (M >= 1 and fits(belief.particles, (B, N, M, NUM_FEATURES)) and fits(belief.log_weights, (B, N, M))):
+            return False
+    if agents is not None and not (isinstance(agents, AgentReference) and fits(agents.speed, (B, N))
+                                   and fits(agents.path, (B, N, T, 2))):
+        return False
+    if warm_start is not None and not fits(warm_start, (B, T, 2)):
+        return False
+    if candidate_cost is not None and not (isinstance(candidate_cost, Tensor) and candidate_cost.is_floating_point()
+                                           and candidate_cost.device.type == "cpu"
+                                           and tuple(candidate_cost.shape) == (B, C)):
+        return False
+    return candidate_probs is None or fits(candidate_probs, (B, C, N, K))
 
 
 def _check_candidate_probs(probs: Tensor, prediction: GaussianMixture, C: int) -> None:
