@@ -69,7 +69,7 @@ class PreparedScene:
 
 def prepare_scene(ego: EgoState, reference: Tensor, prediction: GaussianMixture, cfg: ObjectiveConfig,
                   belief: Optional[ParticleBelief] = None, agents: Optional[AgentReference] = None,
-                  validate: bool = True) -> PreparedScene:
+                  validate: bool = True, native: bool = False) -> PreparedScene:
     """Validate the inputs (optional) and precompute the plan-independent parts.
 
     Args:
@@ -79,6 +79,9 @@ def prepare_scene(ego: EgoState, reference: Tensor, prediction: GaussianMixture,
         cfg: objective hyperparameters.
         belief: ParticleBelief (B, N, M, D); required when cfg.alpha3 > 0.
         agents: AgentReference (what each agent wants); required with a belief.
+        native: compute them in one C++ call (``torch.ops.torchprobe.prepare_scene``,
+            the native kernels loaded, CPU float32/float64); the torch code below is
+            its reference.
     """
     if validate:
         ego.validate()
@@ -103,8 +106,10 @@ def prepare_scene(ego: EgoState, reference: Tensor, prediction: GaussianMixture,
     if cfg.alpha3 > 0 and (belief is None or agents is None):
         raise ValueError("belief/agents: both are required when objective.alpha3 > 0 (probing)")
 
+    dtype, device = prediction.means.dtype, prediction.means.device
+    if native and device.type == "cpu" and dtype in (torch.float32, torch.float64):
+        return _prepare_native(ego, reference, prediction, cfg, belief, agents)
     pred = prediction.sanitized()
-    dtype, device = pred.means.dtype, pred.means.device
     T = pred.horizon
     ego_cov = ego_covariance(T, cfg.dt, cfg.risk.ego_sigma0, cfg.risk.ego_sigma_growth, dtype=dtype, device=device)
     static_logits = particles = log_weights = info_static = None
@@ -134,6 +139,29 @@ def prepare_scene(ego: EgoState, reference: Tensor, prediction: GaussianMixture,
         r=torch.tensor(cfg.utility.r, dtype=dtype, device=device),
         cfg=cfg,
     )
+
+
+def _prepare_native(ego: EgoState, reference: Tensor, prediction: GaussianMixture, cfg: ObjectiveConfig,
+                    belief: Optional[ParticleBelief], agents: Optional[AgentReference]) -> PreparedScene:
+    p = prediction
+    with_belief = belief is not None and agents is not None
+    out = torch.ops.torchprobe.prepare_scene(
+        p.means, p.covs, p.probs, p.mask, belief.particles if with_belief else None,
+        belief.log_weights if with_belief else None, agents.speed if with_belief else None,
+        agents.path if with_belief else None, cfg.dt, cfg.risk.ego_sigma0, cfg.risk.ego_sigma_growth,
+        cfg.behaviour.rationality)
+    means, covs, probs, prec, bures2 = out[:5]
+    static_logits = info_static = particles = log_weights = None
+    if with_belief:
+        static_logits, S, Cbar, phi_scaled = out[5:]
+        info_static = (S, Cbar, phi_scaled)
+        particles, log_weights = belief.particles, belief.log_weights
+    dtype, device = means.dtype, means.device
+    return PreparedScene(
+        state0=ego.state, reference=reference, prediction=GaussianMixture(means, covs, probs, p.mask),
+        prec=prec, bures2=bures2, particles=particles, log_weights=log_weights, static_logits=static_logits,
+        info_static=info_static, q=torch.tensor(cfg.utility.q, dtype=dtype, device=device),
+        r=torch.tensor(cfg.utility.r, dtype=dtype, device=device), cfg=cfg)
 
 
 def repeat_scene(scene: PreparedScene, repeats: int) -> PreparedScene:
@@ -174,6 +202,6 @@ def with_mode_probs(scene: PreparedScene, probs: Tensor) -> PreparedScene:
     shift = torch.log(probs.clamp_min(tiny)) - torch.log(p.probs.clamp_min(tiny))  # (B, N, K)
     static_logits = scene.static_logits + shift[..., None]
     S, Cbar, phi = scene.info_static
-    w = scene.log_weights.exp()
-    return dataclasses.replace(out, static_logits=static_logits,
-                               info_static=((w[:, :, None, :] * static_logits).sum(-1), Cbar, phi))
+    # S_k = Σ_m w_m s_mk moves by shift_k Σ_m w_m: exactly S where the probabilities are the same
+    w_sum = scene.log_weights.exp().sum(-1)[..., None]  # (B, N, 1)
+    return dataclasses.replace(out, static_logits=static_logits, info_static=(S + shift * w_sum, Cbar, phi))

@@ -22,7 +22,8 @@ from pathlib import Path
 from typing import Any, Optional
 
 _SOURCES = tuple(Path(__file__).with_name(f)
-                 for f in ("footprint.cpp", "objective.cpp", "check.cpp", "solve.cpp", "bodies.cpp", "inputs.cpp"))
+                 for f in ("footprint.cpp", "objective.cpp", "check.cpp", "solve.cpp", "bodies.cpp", "inputs.cpp",
+                           "prepare.cpp"))
 #: headers the sources include: their digest is a build flag, so that torch's extension
 #: cache (which hashes the sources and flags only) rebuilds when a header changes
 _HEADERS = tuple(Path(__file__).with_name(f) for f in ("rows.h",))

@@ -149,12 +149,13 @@ class Planner:
             raise ValueError(f"reference: expected (B, T+1, 4) or (B, C, T+1, 4), got {tuple(reference.shape)}")
         B, C = reference.shape[:2]
         use_belief = oc.alpha3 > 0
+        native = resolve(cfg.backend, reference.device)
         if validate:
             check_plan_inputs(ego, reference, prediction, belief, agents, warm_start, candidate_cost, candidate_probs,
-                              native=resolve(cfg.backend, reference.device))
+                              native=native)
         # check_plan_inputs covered everything prepare_scene would validate
-        scene = prepare_scene(ego, reference[:, 0], prediction, oc,
-                              belief if use_belief else None, agents if use_belief else None, validate=False)
+        scene = prepare_scene(ego, reference[:, 0], prediction, oc, belief if use_belief else None,
+                              agents if use_belief else None, validate=False, native=native)
         T = scene.horizon
         dtype, device = scene.state0.dtype, scene.state0.device
         G = len(cfg.guesses)
