@@ -59,9 +59,9 @@ template <typename scalar_t>
 struct Work {
   // tz: tanh z (T, 2); trig: cos and sin of each state's heading (T+1, 2); ref_trig: the
   // reference's (T, 2) for the row ref_row, which stays the same over its iterations
-  // lam, g: the chance term's multipliers and margins (N, K, T), the row's own
+  // lam, g: the chance term's multipliers and margins (N, K, T), the row's own; c_scratch its per-step work
   std::vector<scalar_t> u, tz, x, trig, ref_trig, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, scratch, gk,
-      gd, dd, dth, lam, g;
+      gd, dd, dth, lam, g, c_scratch;
   std::vector<char> clamp;
   // the latest evaluation's unweighted terms (utility, safety, information, footprint, chance),
   // largest chance-constraint violation and Info^i per agent (N): what the planner reports
@@ -72,7 +72,8 @@ struct Work {
       : u(p.T * 2), tz(p.T * 2), x((p.T + 1) * 4), trig((p.T + 1) * 2), ref_trig(p.T * 2), G(p.T * 4), Gu(p.T * 2),
         gpos(p.T * 2), gfoot(p.T * 4), risk(p.N * p.K * p.T), riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M),
         qq(p.K * p.M), scratch(3 * p.M), gk(p.K), gd(p.K), dd(p.K * p.T), dth(p.K * p.T),
-        lam(p.c_centres ? p.N * p.K * p.T : 0), g(p.c_centres ? p.N * p.K * p.T : 0), clamp(p.T),
+        lam(p.c_centres ? p.N * p.K * p.T : 0), g(p.c_centres ? p.N * p.K * p.T : 0),
+        c_scratch(p.c_centres ? (2 * p.c_circles + 5) * p.T : 0), clamp(p.T),
         terms{0, 0, 0, 0, 0}, violation(0), info(p.N) {}
 };
 
@@ -86,55 +87,86 @@ inline scalar_t wrap_angle(scalar_t a) {
 // CC-MPC's chance term of the plan x (T+1, 4), trig its headings' cos and sin, against scene
 // s (chance.chance_margins, costs/chance.py): per agent mode and step the margin g, the
 // smallest over pairs of circles of |ego circle - agent circle| - z |C^1/2 a| (a their
-// unit vector, the spread held constant as in chance._margin), less r_safe and the extra
-// pair distance; the value sum (relu(lam - rho g)^2 - lam^2) / (2 rho) over the modes with
-// p_k > 0 of real agents. Writes w.g and w.violation, adds the gradient to w.G; returns it.
+// unit vector, the spread held constant as in chance._margin; the first of equal pairs),
+// less r_safe and the extra pair distance; the value sum (relu(lam - rho g)^2 - lam^2) /
+// (2 rho) over the modes with p_k > 0 of real agents. Writes w.g and w.violation, adds the
+// gradient to w.G; returns the value. The loops run over the steps, so that they vectorise.
 template <typename scalar_t>
 scalar_t chance_term(const Problem<scalar_t>& p, int64_t s, const scalar_t* x, const scalar_t* cs,
                      Work<scalar_t>& w) {
   const int64_t N = p.N, K = p.K, T = p.T, Cc = p.c_circles, NKT = N * K * T, plane = p.S * NKT;
   const scalar_t inactive = scalar_t(1e6);  // chance.INACTIVE
+  const scalar_t inf = std::numeric_limits<scalar_t>::infinity(), eps = scalar_t(1e-12), z = p.c_z;
+  // the ego's circles (Cc, T) and the per-step scratch of the binding pair
+  scalar_t* ex = w.c_scratch.data();
+  scalar_t* ey = ex + Cc * T;
+  scalar_t* best = ey + Cc * T;
+  scalar_t* bx = best + T;
+  scalar_t* by = bx + T;
+  scalar_t* bd = by + T;
+  scalar_t* bo = bd + T;
+  for (int64_t i = 0; i < Cc; ++i)
+    for (int64_t t = 0; t < T; ++t) {
+      ex[i * T + t] = x[(t + 1) * 4] + p.c_offsets[i] * cs[(t + 1) * 2];
+      ey[i * T + t] = x[(t + 1) * 4 + 1] + p.c_offsets[i] * cs[(t + 1) * 2 + 1];
+    }
   scalar_t acc = 0, worst = 0;
   for (int64_t nk = 0; nk < N * K; ++nk) {
-    const int64_t e0 = s * NKT + nk * T;
+    scalar_t* gt = w.g.data() + nk * T;
     const bool live = p.mask[s * N + nk / K] && p.probs[s * N * K + nk] > 0;
-    for (int64_t t = 0; t < T; ++t) {
-      scalar_t* gt = w.g.data() + nk * T + t;
-      if (!live) {
-        *gt = inactive;
-        continue;
-      }
-      const int64_t e = e0 + t;
-      const scalar_t* st = x + (t + 1) * 4;
-      const scalar_t c = cs[(t + 1) * 2], sn = cs[(t + 1) * 2 + 1];
-      const scalar_t c00 = p.c_cov[e], c01 = p.c_cov[plane + e], c11 = p.c_cov[2 * plane + e];
-      const scalar_t* ac = p.c_centres + e * Cc * 2;
-      // the closest pair binds (the first of equal ones)
-      scalar_t best = std::numeric_limits<scalar_t>::infinity(), bx = 0, by = 0, bd = 1, bo = 0;
-      for (int64_t i = 0; i < Cc; ++i) {
-        const scalar_t ex = st[0] + p.c_offsets[i] * c, ey = st[1] + p.c_offsets[i] * sn;
-        for (int64_t j = 0; j < Cc; ++j) {
-          const scalar_t dx = ex - ac[j * 2], dy = ey - ac[j * 2 + 1];
-          const scalar_t d = std::sqrt(std::max(dx * dx + dy * dy, scalar_t(1e-12)));
+    if (!live) {
+      for (int64_t t = 0; t < T; ++t) gt[t] = inactive;
+      continue;
+    }
+    const int64_t e0 = s * NKT + nk * T;
+    const scalar_t* c00 = p.c_cov + e0;
+    const scalar_t* c01 = p.c_cov + plane + e0;
+    const scalar_t* c11 = p.c_cov + 2 * plane + e0;
+    const scalar_t* ext = p.c_extra + e0;
+    for (int64_t t = 0; t < T; ++t) best[t] = inf;
+    for (int64_t i = 0; i < Cc; ++i) {
+      const scalar_t* exi = ex + i * T;
+      const scalar_t* eyi = ey + i * T;
+      const scalar_t oi = p.c_offsets[i];
+      for (int64_t j = 0; j < Cc; ++j) {
+        // the agent circles planar: (S, N, K, Cc, 2, T)
+        const scalar_t* ax = p.c_centres + ((s * N * K + nk) * Cc + j) * 2 * T;
+        const scalar_t* ay = ax + T;
+#pragma omp simd
+        for (int64_t t = 0; t < T; ++t) {
+          const scalar_t dx = exi[t] - ax[t], dy = eyi[t] - ay[t];
+          const scalar_t d2 = dx * dx + dy * dy;
+          const scalar_t d = std::sqrt(d2 > eps ? d2 : eps);
           const scalar_t a0 = dx / d, a1 = dy / d;
-          const scalar_t quad = a0 * a0 * c00 + scalar_t(2) * a0 * a1 * c01 + a1 * a1 * c11;
-          const scalar_t m = d - p.c_z * std::sqrt(std::max(quad, scalar_t(0)));
-          if (m < best) { best = m; bx = dx; by = dy; bd = d; bo = p.c_offsets[i]; }
+          const scalar_t quad = a0 * a0 * c00[t] + scalar_t(2) * a0 * a1 * c01[t] + a1 * a1 * c11[t];
+          const scalar_t m = d - z * std::sqrt(quad > 0 ? quad : scalar_t(0));
+          const bool take = m < best[t];
+          best[t] = take ? m : best[t];
+          bx[t] = take ? dx : bx[t];
+          by[t] = take ? dy : by[t];
+          bd[t] = take ? d : bd[t];
+          bo[t] = take ? oi : bo[t];
         }
       }
-      const scalar_t gv = best - p.c_r_safe - p.c_extra[e];
-      *gt = gv;
-      worst = std::max(worst, -gv);
-      const scalar_t lam = w.lam[nk * T + t], hinge = std::max(lam - p.c_rho * gv, scalar_t(0));
-      acc += (hinge * hinge - lam * lam) / (scalar_t(2) * p.c_rho);
-      if (hinge == 0) continue;
-      // d value / d g = -hinge; d g / d ego circle = a; the circle moves with the heading
-      const scalar_t gx = -hinge * bx / bd, gy = -hinge * by / bd;
-      scalar_t* G = w.G.data() + t * 4;
-      G[0] += gx;
-      G[1] += gy;
-      G[2] += bo * (gy * c - gx * sn);
     }
+    const scalar_t* lam = w.lam.data() + nk * T;
+    scalar_t part = 0, low = 0;
+#pragma omp simd reduction(+ : part) reduction(max : low)
+    for (int64_t t = 0; t < T; ++t) {
+      const scalar_t gv = best[t] - p.c_r_safe - ext[t];
+      gt[t] = gv;
+      low = std::max(low, -gv);
+      const scalar_t l = lam[t], hinge = std::max(l - p.c_rho * gv, scalar_t(0));
+      part += (hinge * hinge - l * l) / (scalar_t(2) * p.c_rho);
+      // d value / d g = -hinge; d g / d ego circle = a; the circle moves with the heading
+      const scalar_t gx = -hinge * bx[t] / bd[t], gy = -hinge * by[t] / bd[t];
+      const scalar_t c = cs[(t + 1) * 2], sn = cs[(t + 1) * 2 + 1];
+      w.G[t * 4] += gx;
+      w.G[t * 4 + 1] += gy;
+      w.G[t * 4 + 2] += bo[t] * (gy * c - gx * sn);
+    }
+    acc += part;
+    worst = std::max(worst, low);
   }
   w.violation = worst;
   return acc;
@@ -523,10 +555,10 @@ Inputs prepare(const at::Tensor& state0, const at::Tensor& z0, const at::Tensor&
   in.cc = oc(chance_centres); in.cx = oc(chance_extra); in.cv = oc(chance_cov); in.co = oc(chance_offsets);
   if (in.cc.defined()) {
     TORCH_CHECK(in.cc.dim() == 6 && in.cc.size(0) == S && in.cc.size(1) == N && in.cc.size(2) == K &&
-                    in.cc.size(3) == T && in.cc.size(5) == 2 && in.cx.numel() == S * N * K * T &&
-                    in.cv.numel() == 3 * S * N * K * T && in.co.defined() && in.co.numel() == in.cc.size(4) &&
+                    in.cc.size(4) == 2 && in.cc.size(5) == T && in.cx.numel() == S * N * K * T &&
+                    in.cv.numel() == 3 * S * N * K * T && in.co.defined() && in.co.numel() == in.cc.size(3) &&
                     chance_consts.size() == 4 && chance_consts[3] >= 1,
-                "adam_solve: chance centres (S, N, K, T, Cc, 2), extra (S, N, K, T), cov (3, S, N, K, T), "
+                "adam_solve: chance centres (S, N, K, Cc, 2, T), extra (S, N, K, T), cov (3, S, N, K, T), "
                 "offsets (Cc) and 4 chance constants (z, r_safe, rho, every) expected");
     in.chance.assign(chance_consts.begin(), chance_consts.end());
   }
@@ -555,7 +587,7 @@ Problem<scalar_t> problem(const Inputs& in) {
   p.steps = in.steps;
   p.plane = in.S * in.N * in.K * in.T;
   p.c_centres = ptr(in.cc); p.c_extra = ptr(in.cx); p.c_cov = ptr(in.cv); p.c_offsets = ptr(in.co);
-  p.c_circles = in.cc.defined() ? in.cc.size(4) : 0;
+  p.c_circles = in.cc.defined() ? in.cc.size(3) : 0;
   p.c_z = in.chance.empty() ? 0 : in.chance[0];
   p.c_r_safe = in.chance.empty() ? 0 : in.chance[1];
   p.c_rho = in.chance.empty() ? 1 : in.chance[2];

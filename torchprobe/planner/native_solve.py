@@ -113,8 +113,9 @@ def _arguments(cfg: PlannerConfig, scene: PreparedScene, state0: Tensor, referen
 
 def _chance_arguments(cfg: PlannerConfig, scene: PreparedScene) -> list:
     """CC-MPC's plan-independent inputs at scene level (what Planner._solve keeps in aux):
-    circle centres (S, N, K, T, Cc, 2), extra pair distance (S, N, K, T), covariance
-    entries (3, S, N, K, T), the ego's circle offsets (Cc) and (z, r_safe, rho, every)."""
+    circle centres (S, N, K, Cc, 2, T, planar: the kernel's loops run over the steps),
+    extra pair distance (S, N, K, T), covariance entries (3, S, N, K, T), the ego's circle
+    offsets (Cc) and (z, r_safe, rho, every)."""
     if cfg.name != "cc_mpc":
         return [None, None, None, None, []]
     from ..chance import agent_circles, circle_offsets, covariance_entries
@@ -128,5 +129,6 @@ def _chance_arguments(cfg: PlannerConfig, scene: PreparedScene) -> list:
     else:  # chance_margins' single point per vehicle
         centres, extra = p.means[..., None, :], torch.zeros(p.means.shape[:-1], dtype=dtype, device=device)
     z = float(torch.special.ndtri(torch.tensor(1.0 - c.epsilon, dtype=torch.float64)))
-    return [centres, extra, torch.stack(covariance_entries(p.covs)), circle_offsets(c.circles, c.length, dtype, device),
+    planar = centres.permute(0, 1, 2, 4, 5, 3).contiguous()
+    return [planar, extra, torch.stack(covariance_entries(p.covs)), circle_offsets(c.circles, c.length, dtype, device),
             [z, c.r_safe, c.penalty, float(c.multiplier_every)]]
