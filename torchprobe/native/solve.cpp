@@ -41,7 +41,7 @@ struct Problem {
   const bool* mask;
   const scalar_t *logits, *phi, *log_weights, *weights, *Ssum, *Cbar;  // null without the information term
   const scalar_t *middle, *tangent, *screen2, *extra, *guarded, *at, *velocity, *offsets;  // null without footprint
-  // CC-MPC (null without): the agents' circle centres (S, N, K, T, Cc, 2), the pair distance
+  // CC-MPC (null without): the agents' circle centres (S, N, K, Cc, 2, T), the pair distance
   // added where a heading is unknown (S, N, K, T), the covariance entries c00, c01, c11
   // (3, S, N, K, T), the ego's circle offsets (Cc)
   const scalar_t *c_centres, *c_extra, *c_cov, *c_offsets;
