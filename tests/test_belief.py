@@ -9,7 +9,7 @@ import torch
 
 from torchprobe import (ParticleBelief, effective_sample_size, init_belief, observation_log_likelihood,
                         posterior_mean_cov, reweight, systematic_resample)
-from torchprobe.belief import gaussian_log_pdf_2d
+from torchprobe.belief import gaussian_log_pdf_2d, rejuvenate
 
 D64 = torch.float64
 
@@ -354,3 +354,31 @@ def test_resample_refuses_all_weights_minus_inf():
     b = ParticleBelief(torch.rand(1, 1, 5, 3), torch.full((1, 1, 5), -math.inf))
     with pytest.raises(ValueError, match="log_weights: not normalised.*-inf"):
         systematic_resample(b)
+
+
+def test_per_row_generators_draw_as_each_row_alone():
+    # the runner's batched draws: row b from generators[b] equals row b resampled or
+    # transitioned on its own with that generator, bit for bit
+    g0 = torch.Generator().manual_seed(0)
+    B, N, M = 4, 3, 16
+    x = torch.randn(B, N, M, 3, generator=g0, dtype=D64)
+    lw = torch.log_softmax(torch.randn(B, N, M, generator=g0, dtype=D64), dim=-1)
+    b = ParticleBelief(x, lw)
+    mask = torch.rand(B, N, generator=g0) < 0.7
+    mean, cov = torch.full((3,), 0.4, dtype=D64), 0.01 * torch.eye(3, dtype=D64)
+
+    def gens():
+        return [torch.Generator().manual_seed(100 + i) for i in range(B)]
+
+    batched, did = systematic_resample(b, generator=gens(), jitter_std=0.05, threshold=1.0, mask=mask)
+    moved = rejuvenate(b, mean, cov, 0.2, gens(), mask)
+    for i, (g1, g2) in enumerate(zip(gens(), gens())):
+        row = ParticleBelief(x[i:i + 1], lw[i:i + 1])
+        one, did1 = systematic_resample(row, generator=g1, jitter_std=0.05, threshold=1.0, mask=mask[i:i + 1])
+        assert torch.equal(one.particles, batched.particles[i:i + 1]) and torch.equal(did1, did[i:i + 1])
+        assert torch.equal(one.log_weights, batched.log_weights[i:i + 1])
+        alone = rejuvenate(row, mean, cov, 0.2, g2, mask[i:i + 1])
+        assert torch.equal(alone.particles, moved.particles[i:i + 1])
+        assert torch.equal(alone.log_weights, moved.log_weights[i:i + 1])
+    with pytest.raises(ValueError, match="generator"):
+        systematic_resample(b, generator=gens()[:2], threshold=1.0)

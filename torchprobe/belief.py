@@ -67,6 +67,18 @@ def effective_sample_size(belief: ParticleBelief, validate: bool = True) -> Tens
     return torch.exp(-torch.logsumexp(2.0 * belief.log_weights, dim=-1))
 
 
+def _draw(fn, shape: tuple, generator, dtype, device) -> Tensor:
+    """``fn`` (torch.rand or torch.randn) of ``shape`` (B, ...): from ``generator``, or
+    with a sequence of B distinct generators row b from ``generator[b]``, as if each row
+    were drawn on its own (so a scene's draws do not depend on the others in its batch)."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return fn(shape, generator=generator, dtype=dtype, device=device)
+    if len(generator) != shape[0]:
+        raise ValueError(f"generator: expected one per row ({shape[0]}), got {len(generator)}")
+    return torch.cat([fn((1, *shape[1:]), generator=g, dtype=dtype, device=device) for g in generator]) \
+        if shape[0] else fn(shape, dtype=dtype, device=device)
+
+
 def systematic_resample(belief: ParticleBelief, generator: Optional[torch.Generator] = None,
                         jitter_std: float | Tensor = 0.0, threshold: float = 1.0,
                         mask: Optional[Tensor] = None, validate: bool = True) -> tuple[ParticleBelief, Tensor]:
@@ -74,9 +86,10 @@ def systematic_resample(belief: ParticleBelief, generator: Optional[torch.Genera
 
     One uniform offset per row, M evenly spaced positions in the weights' CDF.
     Resampled particles get Gaussian jitter (std ``jitter_std``, scalar or (D,))
-    and uniform weights; other rows are returned unchanged. ``validate``: raise
-    ``ValueError`` unless the belief is valid (normalised weights; with every
-    weight -inf there is no distribution to draw from).
+    and uniform weights; other rows are returned unchanged. ``generator``: one, or a
+    sequence of B distinct ones (scene b's draws from its own, the same as resampling
+    that scene alone). ``validate``: raise ``ValueError`` unless the belief is valid
+    (normalised weights; with every weight -inf there is no distribution to draw from).
 
     Returns:
         (belief, resampled (B, N) bool)
@@ -91,13 +104,13 @@ def systematic_resample(belief: ParticleBelief, generator: Optional[torch.Genera
     w = belief.log_weights.exp()
     cdf = torch.cumsum(w, dim=-1)
     cdf = cdf / cdf[..., -1:]  # guard against rounding: last entry exactly 1
-    u0 = torch.rand(B, N, 1, generator=generator, dtype=dtype, device=device)
+    u0 = _draw(torch.rand, (B, N, 1), generator, dtype, device)
     pos = (u0 + torch.arange(M, dtype=dtype, device=device)) / M
     idx = torch.searchsorted(cdf.contiguous(), pos.contiguous(), right=True).clamp(max=M - 1)
     new = torch.gather(belief.particles, 2, idx[..., None].expand(B, N, M, D))
     jitter = torch.as_tensor(jitter_std, dtype=dtype, device=device)
     if bool((jitter > 0).any()):
-        new = new + torch.randn(new.shape, generator=generator, dtype=dtype, device=device) * jitter
+        new = new + _draw(torch.randn, tuple(new.shape), generator, dtype, device) * jitter
     uniform = torch.full_like(belief.log_weights, -math.log(M))
     particles = torch.where(do[..., None, None], new, belief.particles)
     log_weights = torch.where(do[..., None], uniform, belief.log_weights)
@@ -119,6 +132,7 @@ def rejuvenate(belief: ParticleBelief, mean: Tensor, cov: Tensor, rate: float,
         belief: particles (B, N, M, D).
         mean: (D,) prior mean; cov: (D, D) prior covariance (SPD).
         rate: switch probability per step, in [0, 1).
+        generator: one, or a sequence of B distinct ones (as in :func:`systematic_resample`).
         mask: (B, N) rows to transition (others unchanged).
     Returns:
         the predicted belief (same shapes).
@@ -131,9 +145,9 @@ def rejuvenate(belief: ParticleBelief, mean: Tensor, cov: Tensor, rate: float,
     dtype, device = belief.particles.dtype, belief.particles.device
     n = min(M - 1, max(1, round(rate * M)))
     # n distinct indices per row: the n smallest of M uniform keys
-    idx = torch.rand(B, N, M, generator=generator, dtype=dtype, device=device).argsort(dim=-1)[..., :n]
+    idx = _draw(torch.rand, (B, N, M), generator, dtype, device).argsort(dim=-1)[..., :n]
     chol = torch.linalg.cholesky(cov.to(dtype=dtype, device=device))
-    z = torch.randn(B, N, n, D, generator=generator, dtype=dtype, device=device)
+    z = _draw(torch.randn, (B, N, n, D), generator, dtype, device)
     fresh = mean.to(dtype=dtype, device=device) + z @ chol.transpose(-1, -2)
     fresh_mask = torch.zeros(B, N, M, dtype=torch.bool, device=device).scatter(-1, idx, True)
     kept = torch.where(fresh_mask, torch.full_like(belief.log_weights, -math.inf), belief.log_weights)

@@ -275,22 +275,22 @@ def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: A
     ll = torch.where(mask[..., None] & torch.isfinite(ll), ll.to(belief.log_weights.dtype), torch.zeros_like(ll))
     post = reweight(belief, ll, mask)
     ess = torch.exp(-torch.logsumexp(2.0 * post.log_weights, dim=-1))
-    parts, lws, res = [], [], []
-    C = len(cfg.type_means)
-    for i in range(B):
-        row = ParticleBelief(post.particles[i:i + 1], post.log_weights[i:i + 1])
-        if cfg.prior == "types":
+    if cfg.prior == "types":
+        parts, lws, res = [], [], []
+        C = len(cfg.type_means)
+        for i in range(B):
+            row = ParticleBelief(post.particles[i:i + 1], post.log_weights[i:i + 1])
             new, did = resample_within_types(row, C, generator=generators[i], jitter_std=cfg.jitter_std,
                                              threshold=cfg.resample_threshold, mask=mask[i:i + 1])
-        else:
-            new, did = systematic_resample(row, generator=generators[i], jitter_std=cfg.jitter_std,
-                                           threshold=cfg.resample_threshold, mask=mask[i:i + 1])
-        parts.append(new.particles)
-        lws.append(new.log_weights)
-        res.append(did)
-    out = ParticleBelief(torch.cat(parts), torch.cat(lws)) if B else post
+            parts.append(new.particles)
+            lws.append(new.log_weights)
+            res.append(did)
+        out = ParticleBelief(torch.cat(parts), torch.cat(lws)) if B else post
+        resampled = torch.cat(res) if B else torch.zeros(0, N, dtype=torch.bool)
+    else:  # every row at once, each drawing from its own generator
+        out, resampled = systematic_resample(post, generator=list(generators[:B]), jitter_std=cfg.jitter_std,
+                                             threshold=cfg.resample_threshold, mask=mask)
     out = ParticleBelief(_bounded(out.particles, cfg), out.log_weights)
-    resampled = torch.cat(res) if B else torch.zeros(0, N, dtype=torch.bool)
     return out, BeliefStep(log_likelihood=ll, updated=mask, resampled=resampled, ess=ess)
 
 
@@ -304,13 +304,13 @@ def _transition(belief: ParticleBelief, cfg: BeliefConfig, generators: Sequence[
     dtype, device = belief.particles.dtype, belief.particles.device
     types = cfg.prior == "types"
     a, b = type_prior(cfg, dtype, device) if types else prior_mean_cov(cfg, dtype, device)
+    if not types:  # a = the prior's mean, b = its covariance; every row at once, each with its generator
+        out = rejuvenate(belief, a, b, cfg.switch_rate, list(generators[:B]), mask)
+        return ParticleBelief(_bounded(out.particles, cfg), out.log_weights)
     rows = []
-    for i in range(B):
+    for i in range(B):  # a = the types' means, b = their probabilities
         row = ParticleBelief(belief.particles[i:i + 1], belief.log_weights[i:i + 1])
-        if types:  # a = the types' means, b = their probabilities
-            rows.append(switch_types(row, a, cfg.type_std, b, cfg.switch_rate, generators[i], mask[i:i + 1]))
-        else:  # a = the prior's mean, b = its covariance
-            rows.append(rejuvenate(row, a, b, cfg.switch_rate, generators[i], mask[i:i + 1]))
+        rows.append(switch_types(row, a, cfg.type_std, b, cfg.switch_rate, generators[i], mask[i:i + 1]))
     return ParticleBelief(_bounded(torch.cat([r.particles for r in rows]), cfg), torch.cat([r.log_weights for r in rows]))
 
 
