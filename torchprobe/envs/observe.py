@@ -207,6 +207,18 @@ def _resolve_route(network, route: list) -> list:
     return out
 
 
+def _points_along(lane, s0: float, points: int, spacing: float):
+    """``lane.position(s0 + k spacing, 0)`` for k < points, (P, 2); on a straight lane one
+    numpy expression with the same arithmetic (bit for bit), as it runs for every agent
+    and lane at every step."""
+    from highway_env.road.lane import StraightLane
+
+    if type(lane) is StraightLane:  # the exact class: a subclass may move its points otherwise
+        s = s0 + np.arange(points) * spacing
+        return lane.start + s[:, None] * lane.direction + 0.0 * lane.direction_lateral
+    return [lane.position(s0 + k * spacing, 0.0) for k in range(points)]
+
+
 def candidate_lanes(network, vehicle, points: int, spacing: float, left_lane_offset: int = -1):
     """Keep / left / right lanes of one vehicle.
 
@@ -235,7 +247,7 @@ def candidate_lanes(network, vehicle, points: int, spacing: float, left_lane_off
             centre[c] = [network.position_heading_along_route(route, s0 + k * spacing, 0.0, vehicle.lane_index)[0]
                          for k in range(points)]
         else:
-            centre[c] = [lane.position(s0 + k * spacing, 0.0) for k in range(points)]
+            centre[c] = _points_along(lane, s0, points, spacing)
         widths[c] = lane.width_at(s0)
         mask[c] = True
     return centre, widths, mask
