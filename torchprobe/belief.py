@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-from typing import Optional
+from typing import Optional, Sequence, Union
 
 import torch
 
@@ -67,7 +67,11 @@ def effective_sample_size(belief: ParticleBelief, validate: bool = True) -> Tens
     return torch.exp(-torch.logsumexp(2.0 * belief.log_weights, dim=-1))
 
 
-def _draw(fn, shape: tuple, generator, dtype, device) -> Tensor:
+#: one generator, or one per row of the batch
+Generators = Union[torch.Generator, Sequence[torch.Generator], None]
+
+
+def _draw(fn, shape: tuple, generator: Generators, dtype, device) -> Tensor:
     """``fn`` (torch.rand or torch.randn) of ``shape`` (B, ...): from ``generator``, or
     with a sequence of B distinct generators row b from ``generator[b]``, as if each row
     were drawn on its own (so a scene's draws do not depend on the others in its batch)."""
@@ -79,7 +83,7 @@ def _draw(fn, shape: tuple, generator, dtype, device) -> Tensor:
         if shape[0] else fn(shape, dtype=dtype, device=device)
 
 
-def systematic_resample(belief: ParticleBelief, generator: Optional[torch.Generator] = None,
+def systematic_resample(belief: ParticleBelief, generator: Generators = None,
                         jitter_std: float | Tensor = 0.0, threshold: float = 1.0,
                         mask: Optional[Tensor] = None, validate: bool = True) -> tuple[ParticleBelief, Tensor]:
     """Systematic resampling of the rows whose ESS < threshold * M.
@@ -118,7 +122,7 @@ def systematic_resample(belief: ParticleBelief, generator: Optional[torch.Genera
 
 
 def rejuvenate(belief: ParticleBelief, mean: Tensor, cov: Tensor, rate: float,
-               generator: Optional[torch.Generator] = None, mask: Optional[Tensor] = None) -> ParticleBelief:
+               generator: Generators = None, mask: Optional[Tensor] = None) -> ParticleBelief:
     """The transition of a parameter that may switch: φ_t = φ_{t-1} with probability
     1 - rate, else a fresh draw from the prior N(mean, cov).
 
