@@ -5,6 +5,7 @@ it passes what they accept unless the input sits at one of their tolerances."""
 from __future__ import annotations
 
 import math
+import zlib
 
 import numpy as np
 import pytest
@@ -54,7 +55,7 @@ def _native_accepts(args, **kw) -> bool:
 
 @pytest.mark.parametrize("mutation", list(MUTATIONS))
 def test_native_check_agrees_with_the_python_checks(mutation):
-    rng = np.random.default_rng(abs(hash(mutation)) % 2 ** 32)
+    rng = np.random.default_rng(zlib.crc32(mutation.encode()))  # the same cases every run
     for _ in range(12):
         x = MUTATIONS[mutation](draw_inputs(rng), rng)
         args = _args(x)
