@@ -51,16 +51,13 @@ def test_native_prepare_equals_the_torch_code(dtype, tol, with_belief):
             assert nat.info_static is None and nat.particles is None
 
 
-def test_plans_from_either_preparation_agree():
+def test_plans_from_either_preparation_agree(monkeypatch):
+    import torchprobe.planner.adam as adam
+
     s = random_scene(2, num_agents=3, num_modes=3, horizon=25, num_particles=30, dtype=torch.float64, seed=4)
     args = (s.ego, s.reference, s.prediction, s.belief, s.agents)
     a = Planner(PlannerConfig(name="probing", iterations=10)).plan(*args)
-    import torchprobe.planner.adam as adam
-
     real = adam.prepare_scene
-    adam.prepare_scene = lambda *x, **k: real(*x, **{**k, "native": False})
-    try:
-        b = Planner(PlannerConfig(name="probing", iterations=10)).plan(*args)
-    finally:
-        adam.prepare_scene = real
+    monkeypatch.setattr(adam, "prepare_scene", lambda *x, **k: real(*x, **{**k, "native": False}))
+    b = Planner(PlannerConfig(name="probing", iterations=10)).plan(*args)
     assert torch.allclose(a.controls, b.controls, rtol=0, atol=1e-9)
