@@ -226,3 +226,21 @@ def test_fast_tanh_within_ulps_of_the_library(dtype, ulps):
     special = torch.tensor([math.nan, math.inf, -math.inf, 0.0, 1e4, -1e4], dtype=dtype)
     th = torch.ops.torchprobe.fast_exp_log(special)[2]
     assert math.isnan(th[0]) and th[1] == 1 and th[2] == -1 and th[3] == 0 and th[4] == 1 and th[5] == -1
+
+
+def test_a_stale_build_lock_is_removed_and_a_fresh_one_kept(tmp_path, monkeypatch):
+    # a build killed midway leaves torch's lock, on which every later build would wait forever
+    import time
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    from torch.utils import cpp_extension
+
+    lock = os.path.join(cpp_extension._get_build_directory("tp_lock_test", verbose=False), "lock")
+    assert not native.clear_stale_lock("tp_lock_test")  # no lock at all
+    open(lock, "w").close()
+    assert not native.clear_stale_lock("tp_lock_test") and os.path.exists(lock)  # a build running now
+    old = time.time() - 2 * native.STALE_LOCK_S
+    os.utime(lock, (old, old))
+    with pytest.warns(RuntimeWarning, match="build lock"):
+        assert native.clear_stale_lock("tp_lock_test")
+    assert not os.path.exists(lock)

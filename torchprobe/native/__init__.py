@@ -14,9 +14,11 @@ not), ``torch``.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import threading
+import time
 import warnings
 from pathlib import Path
 from typing import Any, Optional
@@ -28,6 +30,8 @@ _SOURCES = tuple(Path(__file__).with_name(f)
 #: cache (which hashes the sources and flags only) rebuilds when a header changes
 _HEADERS = tuple(Path(__file__).with_name(f) for f in ("rows.h",))
 _lock = threading.Lock()
+#: [s] a build lock older than this was left by a build that was killed (one takes about a minute)
+STALE_LOCK_S = 600.0
 _module: Any = None
 _error: Optional[str] = None
 
@@ -57,6 +61,7 @@ def load() -> Any:
                 # nor errno are relied on; NaN and inf stay IEEE)
                 digest = hashlib.sha1(b"".join(p.read_bytes() for p in _HEADERS)).hexdigest()[:16]
                 suffix, isa = isa_flags()
+                clear_stale_lock(f"torchprobe_native{suffix}")
                 cpp_extension.load(name=f"torchprobe_native{suffix}", sources=[str(p) for p in _SOURCES],
                                    extra_cflags=["-O3", "-fopenmp-simd", "-fno-trapping-math", "-fno-math-errno",
                                                  *isa, f"-DTORCHPROBE_HEADERS={digest}"],
@@ -65,6 +70,29 @@ def load() -> Any:
             except Exception as e:  # no compiler, no ninja, a failed build: the torch path runs
                 _error = f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
     return _module
+
+
+def clear_stale_lock(name: str, max_age_s: float = STALE_LOCK_S) -> bool:
+    """Remove the build lock of extension ``name`` if it is older than ``max_age_s``.
+
+    torch's build holds ``<build dir>/lock`` while it runs, and every other process
+    waits for it to go, with no timeout: a build killed midway (Ctrl-C, a killed
+    worker) would make every later process wait forever. Returns whether a lock was
+    removed (with a warning naming it)."""
+    from torch.utils import cpp_extension
+
+    try:
+        lock = os.path.join(cpp_extension._get_build_directory(name, verbose=False), "lock")
+        age = time.time() - os.path.getmtime(lock)
+    except (OSError, AttributeError):  # no lock (the usual case), or a torch without the helper
+        return False
+    if age <= max_age_s:
+        return False
+    warnings.warn(f"torchprobe: removing the native build lock {lock}, {age:.0f} s old: a build that was killed "
+                  "left it (a build takes about a minute)", RuntimeWarning, stacklevel=3)
+    with contextlib.suppress(FileNotFoundError):
+        os.remove(lock)
+    return True
 
 
 def isa_flags() -> tuple[str, list[str]]:
