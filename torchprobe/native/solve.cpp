@@ -57,8 +57,9 @@ struct Problem {
 // Per-thread scratch for one row's evaluation.
 template <typename scalar_t>
 struct Work {
-  // tz: tanh z (T, 2); trig: cos and sin of each state's heading (T+1, 2); ref_trig: the
-  // reference's (T, 2) for the row ref_row, which stays the same over its iterations
+  // tz: tanh z (T, 2); trig: cos and sin of each state's heading (T+1, 2); for the row
+  // ref_row, whose reference stays the same over its iterations (row_setup): ref_trig the
+  // reference headings' cos and sin (T, 2), riskpos its positions (T, 2)
   // lam, g: the chance term's multipliers and margins (N, K, T), the row's own; c_scratch its per-step work
   std::vector<scalar_t> u, tz, x, trig, ref_trig, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, scratch, gk,
       gd, dd, dth, lam, g, c_scratch;
@@ -82,6 +83,34 @@ template <typename scalar_t>
 inline scalar_t wrap_angle(scalar_t a) {
   const scalar_t two_pi = scalar_t(6.283185307179586476925286766559);
   return a - two_pi * std::floor(a / two_pi + scalar_t(0.5));
+}
+
+// What `row`'s evaluations read of its reference, once per row: ref_trig and riskpos.
+template <typename scalar_t>
+void row_setup(const Problem<scalar_t>& p, int64_t row, Work<scalar_t>& w) {
+  if (w.ref_row == row) return;
+  const scalar_t* ref = p.reference + row * (p.T + 1) * 4;
+  for (int64_t t = 0; t < p.T; ++t) {
+    const scalar_t* rt = ref + (t + 1) * 4;
+    w.ref_trig[t * 2] = std::cos(rt[2]);
+    w.ref_trig[t * 2 + 1] = std::sin(rt[2]);
+    w.riskpos[t * 2] = rt[0];
+    w.riskpos[t * 2 + 1] = rt[1];
+  }
+  w.ref_row = row;
+}
+
+// The soft barrier of `row`'s plan xs (its states 1..T, (T, 4)) against its scene: writes
+// risk (N, K, T), the gradient with respect to the positions into w.gpos; returns the cost.
+template <typename scalar_t>
+scalar_t row_soft_barrier(const Problem<scalar_t>& p, int64_t row, const scalar_t* xs, Work<scalar_t>& w,
+                          scalar_t* risk) {
+  const int64_t N = p.N, K = p.K, T = p.T, NKT = N * K * T, s = row / p.per;
+  std::fill(w.gpos.begin(), w.gpos.end(), scalar_t(0));
+  return torchprobe_native::soft_barrier_row<scalar_t>(
+      xs, 4, p.risk_on_reference ? w.riskpos.data() : nullptr, p.means + s * NKT * 2, p.prec + s * NKT * 4,
+      p.bures2 + s * NKT, p.probs + s * N * K, p.mask + s * N, N, K, T, p.risk_alpha, p.L, p.beta, risk,
+      w.gpos.data(), 2);
 }
 
 // CC-MPC's chance term of the plan x (T+1, 4), trig its headings' cos and sin, against scene
@@ -177,6 +206,7 @@ template <typename scalar_t>
 scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, scalar_t* gz, Work<scalar_t>& w) {
   const int64_t T = p.T, N = p.N, K = p.K, M = p.M, s = row / p.per;
   const scalar_t dt = p.dt;
+  row_setup(p, row, w);
 #pragma omp simd
   for (int64_t i = 0; i < T * 2; ++i) w.tz[i] = torchprobe_native::fast_tanh(z[i]);
   for (int64_t t = 0; t < T; ++t)
@@ -208,13 +238,6 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
   w.violation = 0;
   std::fill(w.info.begin(), w.info.end(), scalar_t(0));
   if (p.a1 != 0) {  // utility (tracking.py)
-    if (p.reference_frame && w.ref_row != row) {
-      for (int64_t t = 1; t <= T; ++t) {
-        w.ref_trig[(t - 1) * 2] = std::cos(ref[t * 4 + 2]);
-        w.ref_trig[(t - 1) * 2 + 1] = std::sin(ref[t * 4 + 2]);
-      }
-      w.ref_row = row;
-    }
     scalar_t acc = 0;
     for (int64_t t = 1; t <= T; ++t) {
       const scalar_t* st = x + t * 4;
@@ -247,18 +270,7 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
   }
   const int64_t NKT = N * K * T;
   if (p.a2 != 0 || p.a3 != 0) {  // the soft barrier, and the risk the information term's cutoff reads
-    const scalar_t* rp = nullptr;
-    if (p.risk_on_reference) {
-      for (int64_t t = 0; t < T; ++t) {
-        w.riskpos[t * 2] = ref[(t + 1) * 4];
-        w.riskpos[t * 2 + 1] = ref[(t + 1) * 4 + 1];
-      }
-      rp = w.riskpos.data();
-    }
-    std::fill(w.gpos.begin(), w.gpos.end(), scalar_t(0));
-    const scalar_t cost = torchprobe_native::soft_barrier_row<scalar_t>(
-        x + 4, 4, rp, p.means + s * NKT * 2, p.prec + s * NKT * 4, p.bures2 + s * NKT, p.probs + s * N * K,
-        p.mask + s * N, N, K, T, p.risk_alpha, p.L, p.beta, w.risk.data(), w.gpos.data(), 2);
+    const scalar_t cost = row_soft_barrier(p, row, x + 4, w, w.risk.data());
     w.terms[1] = cost;
     if (p.a2 != 0) {
       f += p.a2 * cost;
@@ -385,23 +397,10 @@ struct BestValues {
   // the kept plan's, once (mode_risk along it, or along the reference)
   void risk_of_kept(const Problem<scalar_t>& p, int64_t row, Work<scalar_t>& w) const {
     if (p.a2 != 0 || p.a3 != 0) return;
-    const int64_t T = p.T, NKT = p.N * p.K * p.T, s = row / p.per;
-    const scalar_t* xs = states + row * (T + 1) * 4;
+    const scalar_t* xs = states + row * (p.T + 1) * 4;
     if (!std::isfinite(xs[4])) return;  // no finite evaluation: stays NaN
-    const scalar_t* rp = nullptr;
-    if (p.risk_on_reference) {
-      const scalar_t* ref = p.reference + row * (T + 1) * 4;
-      for (int64_t t = 0; t < T; ++t) {
-        w.riskpos[t * 2] = ref[(t + 1) * 4];
-        w.riskpos[t * 2 + 1] = ref[(t + 1) * 4 + 1];
-      }
-      rp = w.riskpos.data();
-    }
-    std::fill(w.gpos.begin(), w.gpos.end(), scalar_t(0));
-    torchprobe_native::soft_barrier_row<scalar_t>(xs + 4, 4, rp, p.means + s * NKT * 2, p.prec + s * NKT * 4,
-                                                  p.bures2 + s * NKT, p.probs + s * p.N * p.K, p.mask + s * p.N,
-                                                  p.N, p.K, T, p.risk_alpha, p.L, p.beta,
-                                                  risk + row * NKT, w.gpos.data(), 2);
+    row_setup(p, row, w);
+    row_soft_barrier(p, row, xs + 4, w, risk + row * p.N * p.K * p.T);
   }
 };
 
