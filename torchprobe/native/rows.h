@@ -290,62 +290,91 @@ scalar_t footprint_row(const scalar_t* eb, const scalar_t* middle, const scalar_
 // (N, K, T, 2), prec (N, K, T, 4), bures2 (N, K, T), probs (N, K), mask (N); risk_pos
 // (T, 2) or null (the risk on the plan). Writes risk (N, K, T), adds the cost's
 // gradient with respect to ego to grad (T, 2) with `stride` between steps, returns the
-// cost. The loop over steps vectorises: softplus is log(1 + e^z) (torch's log1p differs
-// by at most an ulp of 1 where e^z is that small).
+// cost. One loop over all N K T entries, so that it vectorises without a remainder per
+// mode: the plan's positions, the probabilities and the mask are laid out per entry
+// first, and each entry's gradient is summed over the modes after. softplus is
+// log(1 + e^z) and its slope e^z / (1 + e^z) from the same e^z (torch's log1p differs by
+// at most an ulp of 1 where e^z is that small; above 20 both are torch's threshold's).
 template <typename scalar_t>
 scalar_t soft_barrier_row(const scalar_t* ego, int64_t ego_stride, const scalar_t* risk_pos, const scalar_t* means,
                           const scalar_t* prec, const scalar_t* bures2, const scalar_t* probs, const bool* mask,
                           int64_t N, int64_t K, int64_t T, scalar_t alpha, scalar_t L, scalar_t beta, scalar_t* risk,
                           scalar_t* grad, int64_t grad_stride) {
   const bool on_plan = risk_pos == nullptr;
-  // where the risk is measured from, without a branch in the loops (so that they vectorise)
-  const scalar_t* rp = on_plan ? ego : risk_pos;
-  const int64_t rs = on_plan ? ego_stride : 2;
-  const scalar_t one = 1, zero = 0, half = 0.5;
-  scalar_t acc = 0;
-  for (int64_t n = 0; n < N; ++n) {
-    const bool live = mask[n];
-    for (int64_t k = 0; k < K; ++k) {
-      const int64_t nk = n * K + k;
-      const scalar_t p = probs[nk];
-      const scalar_t* mu = means + nk * T * 2;
-      const scalar_t* P = prec + nk * T * 4;
-      const scalar_t* b2 = bures2 + nk * T;
-      scalar_t* rk = risk + nk * T;
-      if (!live) {  // the risk only (the information term's cutoff reads it)
-        for (int64_t t = 0; t < T; ++t) {
-          const scalar_t rx = rp[t * rs] - mu[t * 2], ry = rp[t * rs + 1] - mu[t * 2 + 1];
-          const scalar_t W = std::sqrt(std::max(rx * rx + ry * ry + b2[t], zero));
-          rk[t] = p * (one + fast_exp(-alpha * W));
-        }
-        continue;
-      }
-      scalar_t part = 0;
-#pragma omp simd reduction(+ : part)
-      for (int64_t t = 0; t < T; ++t) {
-        const scalar_t dx = ego[t * ego_stride] - mu[t * 2], dy = ego[t * ego_stride + 1] - mu[t * 2 + 1];
-        const scalar_t pxx = P[t * 4], pxy = half * (P[t * 4 + 1] + P[t * 4 + 2]), pyy = P[t * 4 + 3];
-        const scalar_t Pdx = pxx * dx + pxy * dy, Pdy = pxy * dx + pyy * dy;
-        const scalar_t m2 = dx * Pdx + dy * Pdy;
-        const scalar_t m = std::sqrt(m2 < zero ? zero : m2);  // NaN stays NaN: the row falls back
-        const scalar_t rx = rp[t * rs] - mu[t * 2], ry = rp[t * rs + 1] - mu[t * 2 + 1];  // dx, dy on the plan
-        const scalar_t w2 = rx * rx + ry * ry + b2[t];
-        const scalar_t W = std::sqrt(w2 < zero ? zero : w2);
-        const scalar_t ex = fast_exp(-alpha * W);
-        const scalar_t r = p * (one + ex);
-        rk[t] = r;
-        const scalar_t q = m - L * r, z = -beta * q;
-        part += z > scalar_t(20) ? z : fast_log(one + fast_exp(z));
-        // d softplus(-beta q) / dq = -beta sigmoid(-beta q); d|d|_P/dp = P d / |d|_P (0 at the kink)
-        const scalar_t sg = -beta / (one + fast_exp(beta * q));
-        const scalar_t inv_m = m > zero ? one / m : zero;
-        // q = m - L r, dr/dp = -alpha p e d / W where the risk is on the plan
-        const scalar_t kk = on_plan ? L * alpha * p * ex * (W > zero ? one / W : zero) : zero;
-        grad[t * grad_stride] += sg * (Pdx * inv_m + kk * dx);
-        grad[t * grad_stride + 1] += sg * (Pdy * inv_m + kk * dy);
-      }
-      acc += part;
+  const int64_t NK = N * K, NKT = NK * T;
+  thread_local std::vector<scalar_t> buf;
+  buf.resize(8 * NKT + 4 * T);
+  scalar_t* ex = buf.data();
+  scalar_t* ey = ex + NKT;
+  scalar_t* rx = ey + NKT;  // where the risk is measured from
+  scalar_t* ry = rx + NKT;
+  scalar_t* pe = ry + NKT;  // p_k per entry
+  scalar_t* lv = pe + NKT;  // 1 for a real agent, 0 for padding (its risk only: the cutoff reads it)
+  scalar_t* gx = lv + NKT;
+  scalar_t* gy = gx + NKT;
+  scalar_t* step = gy + NKT;  // (4, T): the plan's x, y, then the risk positions' x, y
+  for (int64_t t = 0; t < T; ++t) {
+    step[t] = ego[t * ego_stride];
+    step[T + t] = ego[t * ego_stride + 1];
+    step[2 * T + t] = on_plan ? step[t] : risk_pos[t * 2];
+    step[3 * T + t] = on_plan ? step[T + t] : risk_pos[t * 2 + 1];
+  }
+  for (int64_t nk = 0; nk < NK; ++nk) {
+    const scalar_t p = probs[nk], live = mask[nk / K] ? scalar_t(1) : scalar_t(0);
+#pragma omp simd
+    for (int64_t t = 0; t < T; ++t) {
+      const int64_t e = nk * T + t;
+      ex[e] = step[t];
+      ey[e] = step[T + t];
+      rx[e] = step[2 * T + t];
+      ry[e] = step[3 * T + t];
+      pe[e] = p;
+      lv[e] = live;
     }
+  }
+  const scalar_t one = 1, zero = 0, half = 0.5, cap = 20;
+  const scalar_t la = on_plan ? L * alpha : zero;  // dr/dp = -alpha p e d / W only where the risk is on the plan
+  scalar_t acc = 0;
+#pragma omp simd reduction(+ : acc)
+  for (int64_t e = 0; e < NKT; ++e) {
+    const scalar_t mx = means[e * 2], my = means[e * 2 + 1];
+    const scalar_t dx = ex[e] - mx, dy = ey[e] - my;
+    const scalar_t pxx = prec[e * 4], pxy = half * (prec[e * 4 + 1] + prec[e * 4 + 2]), pyy = prec[e * 4 + 3];
+    const scalar_t Pdx = pxx * dx + pxy * dy, Pdy = pxy * dx + pyy * dy;
+    const scalar_t m2 = dx * Pdx + dy * Pdy;
+    const scalar_t m = std::sqrt(m2 < zero ? zero : m2);  // NaN stays NaN: the row falls back
+    const scalar_t qx = rx[e] - mx, qy = ry[e] - my;
+    const scalar_t w2 = qx * qx + qy * qy + bures2[e];
+    const scalar_t W = std::sqrt(w2 < zero ? zero : w2);
+    const scalar_t eW = fast_exp(-alpha * W);
+    const scalar_t r = pe[e] * (one + eW);
+    risk[e] = r;
+    const scalar_t q = m - L * r, z = -beta * q;
+    const scalar_t ez = fast_exp(z);
+    const bool big = z > cap;
+    const scalar_t sp = big ? z : fast_log(one + ez);
+    // d softplus(-beta q) / dq = -beta sigmoid(-beta q); d|d|_P/dp = P d / |d|_P (0 at the kink)
+    const scalar_t sg = big ? -beta : -beta * ez / (one + ez);
+    const scalar_t inv_m = m > zero ? one / m : zero;
+    const scalar_t kk = la * pe[e] * eW * (W > zero ? one / W : zero);
+    const bool live = lv[e] > zero;
+    acc += live ? sp : zero;
+    gx[e] = live ? sg * (Pdx * inv_m + kk * dx) : zero;
+    gy[e] = live ? sg * (Pdy * inv_m + kk * dy) : zero;
+  }
+  scalar_t* sx = step;  // the gradient summed over the modes, per step (reuses the plan's rows)
+  scalar_t* sy = step + T;
+  for (int64_t t = 0; t < T; ++t) sx[t] = sy[t] = zero;
+  for (int64_t nk = 0; nk < NK; ++nk) {
+#pragma omp simd
+    for (int64_t t = 0; t < T; ++t) {
+      sx[t] += gx[nk * T + t];
+      sy[t] += gy[nk * T + t];
+    }
+  }
+  for (int64_t t = 0; t < T; ++t) {
+    grad[t * grad_stride] += sx[t];
+    grad[t * grad_stride + 1] += sy[t];
   }
   return acc;
 }

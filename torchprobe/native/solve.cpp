@@ -61,8 +61,10 @@ struct Work {
   // ref_row, whose reference stays the same over its iterations (row_setup): ref_trig the
   // reference headings' cos and sin (T, 2), riskpos its positions (T, 2)
   // lam, g: the chance term's multipliers and margins (N, K, T), the row's own; c_scratch its per-step work
+  // dd, dth: the information term's distance derivatives (K, T each, x and y); plan_xy, ginfo
+  // its positions and gradient (2, T)
   std::vector<scalar_t> u, tz, x, trig, ref_trig, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, scratch, gk,
-      gd, dd, dth, lam, g, c_scratch;
+      gd, dd, dth, plan_xy, ginfo, lam, g, c_scratch;
   std::vector<char> clamp;
   // the latest evaluation's unweighted terms (utility, safety, information, footprint, chance),
   // largest chance-constraint violation and Info^i per agent (N): what the planner reports
@@ -72,7 +74,8 @@ struct Work {
   Work(const Problem<scalar_t>& p)
       : u(p.T * 2), tz(p.T * 2), x((p.T + 1) * 4), trig((p.T + 1) * 2), ref_trig(p.T * 2), G(p.T * 4), Gu(p.T * 2),
         gpos(p.T * 2), gfoot(p.T * 4), risk(p.N * p.K * p.T), riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M),
-        qq(p.K * p.M), scratch(3 * p.M), gk(p.K), gd(p.K), dd(p.K * p.T), dth(p.K * p.T),
+        qq(p.K * p.M), scratch(3 * p.M), gk(p.K), gd(p.K), dd(p.K * p.T), dth(p.K * p.T), plan_xy(2 * p.T),
+        ginfo(2 * p.T),
         lam(p.c_centres ? p.N * p.K * p.T : 0), g(p.c_centres ? p.N * p.K * p.T : 0),
         c_scratch(p.c_centres ? (2 * p.c_circles + 5) * p.T : 0), clamp(p.T),
         terms{0, 0, 0, 0, 0}, violation(0), info(p.N) {}
@@ -281,6 +284,16 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
     }
   }
   if (p.a3 != 0 && p.logits != nullptr) {  // -a3 sum_i Info^i (costs/information.py, variant "kl")
+    // the plan's positions and the term's gradient with respect to them, planar (T each)
+    scalar_t* px = w.plan_xy.data();
+    scalar_t* py = px + T;
+    scalar_t* gx = w.ginfo.data();
+    scalar_t* gy = gx + T;
+    for (int64_t t = 0; t < T; ++t) {
+      px[t] = x[(t + 1) * 4];
+      py[t] = x[(t + 1) * 4 + 1];
+      gx[t] = gy[t] = 0;
+    }
     for (int64_t n = 0; n < N; ++n) {
       if (!p.mask[s * N + n]) continue;
       const int64_t sn = s * N + n;
@@ -296,19 +309,22 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       }
       if (!any) continue;  // every mode cut off: Info^i = 0, whatever the KL
       const scalar_t* mu = p.means + sn * K * T * 2;
-      for (int64_t k = 0; k < K; ++k) {  // behaviour.distance_feature; d and tanh kept for the gradient
+      // behaviour.distance_feature; its derivative (1 - tanh^2(d / d_max)) (ego - mu) / d kept
+      // per mode and step (planar x, y) for the gradient
+      const scalar_t inv_cap = scalar_t(1) / p.d_max;
+      for (int64_t k = 0; k < K; ++k) {
         scalar_t acc = 0;
-        scalar_t* dk = w.dd.data() + k * T;
-        scalar_t* hk = w.dth.data() + k * T;
+        scalar_t* fx = w.dd.data() + k * T;
+        scalar_t* fy = w.dth.data() + k * T;
         const scalar_t* mk = mu + k * T * 2;
-        const scalar_t inv_cap = scalar_t(1) / p.d_max;
 #pragma omp simd reduction(+ : acc)
         for (int64_t t = 0; t < T; ++t) {
-          const scalar_t dx = mk[t * 2] - x[(t + 1) * 4], dy = mk[t * 2 + 1] - x[(t + 1) * 4 + 1];
+          const scalar_t dx = px[t] - mk[t * 2], dy = py[t] - mk[t * 2 + 1];
           const scalar_t d = std::sqrt(dx * dx + dy * dy + scalar_t(1e-12)), th = torchprobe_native::fast_tanh(d * inv_cap);
-          dk[t] = d;
-          hk[t] = th;
           acc += p.d_max * th;
+          const scalar_t c = (scalar_t(1) - th * th) / d;
+          fx[t] = c * dx;
+          fy[t] = c * dy;
         }
         w.dist[k] = acc;
       }
@@ -322,16 +338,21 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       w.terms[2] -= w.info[n];
       torchprobe_native::kl_agent_backward<scalar_t>(w.gk.data(), w.pi.data(), w.qq.data(), p.phi + sn * M,
                                                      p.weights + sn * M, p.Cbar[sn], K, M, w.gd.data(), w.scratch.data());
-      for (int64_t k = 0; k < K; ++k) {  // d dist_k / d ego_t = sech^2(d / d_max) (ego - mu) / d
-        if (w.gd[k] == 0) continue;
+      for (int64_t k = 0; k < K; ++k) {
+        const scalar_t gdk = w.gd[k];
+        if (gdk == 0) continue;
+        const scalar_t* fx = w.dd.data() + k * T;
+        const scalar_t* fy = w.dth.data() + k * T;
+#pragma omp simd
         for (int64_t t = 0; t < T; ++t) {
-          const scalar_t dx = x[(t + 1) * 4] - mu[(k * T + t) * 2], dy = x[(t + 1) * 4 + 1] - mu[(k * T + t) * 2 + 1];
-          const scalar_t d = w.dd[k * T + t], th = w.dth[k * T + t];
-          const scalar_t c = w.gd[k] * (scalar_t(1) - th * th) / d;
-          w.G[t * 4] += c * dx;
-          w.G[t * 4 + 1] += c * dy;
+          gx[t] += gdk * fx[t];
+          gy[t] += gdk * fy[t];
         }
       }
+    }
+    for (int64_t t = 0; t < T; ++t) {
+      w.G[t * 4] += gx[t];
+      w.G[t * 4 + 1] += gy[t];
     }
   }
   if (p.middle != nullptr) {  // the safety layer's footprint term (costs/footprint.py)
