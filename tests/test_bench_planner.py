@@ -22,7 +22,7 @@ def _finite_positive(x) -> bool:
 def bench(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "results.json"
     argv = ["--quick", "--quiet", "--batch-sizes", "1,4", "--agents", "3", "--particles", "20", "--repeats", "3",
-            "--latency-repeats", "3", "--row-seconds", "1", "--out", str(out)]
+            "--latency-repeats", "3", "--row-seconds", "1", "--throughput-guesses", "warm,coast", "--out", str(out)]
     argv += ["--ipopt-scenes", "2", "--ipopt-iterations", "30"] if HAVE_CASADI else ["--no-ipopt"]
     args = build_parser().parse_args(["bench", *argv])  # through the `torchprobe bench` subcommand
     return args, out
@@ -51,6 +51,9 @@ def test_quick_benchmark_output(bench, capsys):
 
     rows = r["throughput"]
     assert [(x["N"], x["M"], x["B"]) for x in rows] == [(3, 20, 1), (3, 20, 4)]
+    # the throughput rows take --throughput-guesses, the latency rows the planner's four
+    assert r["settings"]["throughput_guesses"] == ["warm", "coast"] and len(lat["guesses"]) == 4
+    assert all(x["rows_per_scene"] == 2 for x in rows) and "throughput rows: guesses warm,coast" in text
     for x in rows:
         assert "error" not in x, x.get("error")
         for key in ("plan_s", "scene_plans_per_s", "peak_rss_mib", "predicted_plan_s", "probe_1it_s", "wall_s"):
@@ -89,9 +92,22 @@ def test_quick_benchmark_output(bench, capsys):
         assert x["ratio"] == pytest.approx(x["native_ms"] / x["torch_ms"])
 
     names = [t["target"] for t in r["targets"]]
-    assert len(names) == 4 + len(sf["rows"])
+    assert len(names) == 6 + len(sf["rows"])
     assert r["targets"][0]["value"] == pytest.approx(lat["median_ms"])
+    vs_ipopt = next(t for t in r["targets"] if "x one IPOPT solve of the no-probing" in t["target"])
+    if HAVE_CASADI:  # the latency over IPOPT's median solve, both from this run
+        assert vs_ipopt["value"] == pytest.approx(lat["median_ms"] / ip["by_beta"][0]["ipopt_solve_ms_median"])
+    else:
+        assert vs_ipopt["value"] is None and vs_ipopt["met"] is None
     assert _finite_positive(r["total_s"])
+
+
+def test_unknown_throughput_guess_is_rejected_before_any_row():
+    from torchprobe.config import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown guess 'wram'"):
+        planner_bench.run_benchmark(quick=True, batch_sizes=[1], agents=[3], particles=[20], latency_repeats=1,
+                                    ipopt=False, throughput_guesses=["warm", "wram"])
 
 
 def test_parsers_reject_bad_lists():

@@ -12,7 +12,8 @@ Sections:
   guesses and iteration budget, on ``random_scene(1, N=3, K=3, M=100, T=25)``, a
   different seed per repeat (scenes built before the clock starts), warm-up calls
   excluded; median and p99.
-* **throughput**: scene-plans/s for every (N, M, B) in the grid, K = 3, T = 25. Each
+* **throughput**: scene-plans/s for every (N, M, B) in the grid, K = 3, T = 25, with
+  the planner's guesses or ``--throughput-guesses``. Each
   row runs in a fresh subprocess so that its peak memory is its own: peak RSS is
   ``getrusage(RUSAGE_SELF).ru_maxrss`` of that child (tracemalloc does not see
   torch's allocations), and ΔRSS subtracts the child's RSS after imports and a
@@ -76,6 +77,10 @@ _RESULT_MARK = "@@PLANNER_BENCH_RESULT@@ "
 #: Settings of a full run and of ``--quick``; explicit flags override either.
 #: The safety layer may cost at most this ratio of a replan without it (issue 15).
 TARGET_SAFETY_RATIO = 1.15
+#: The native solve's targets against IPOPT in the same run (issue 17): the one-scene probing
+#: replan, and the per-scene time at B = 1024 with two guesses.
+TARGET_LATENCY_IPOPT = 0.2
+TARGET_THROUGHPUT_IPOPT = 0.02
 
 DEFAULTS = {
     "full": dict(batch_sizes=[1, 16, 64, 256, 1024], agents=[3, 7], particles=[100, 1000], repeats=5,
@@ -116,6 +121,13 @@ def _float_list(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
     if not out or any(not v > 0 for v in out):
         raise argparse.ArgumentTypeError(f"expected positive numbers, got {text!r}")
+    return out
+
+
+def _str_list(text: str) -> list[str]:
+    out = [t for t in text.replace(" ", "").split(",") if t]
+    if not out:
+        raise argparse.ArgumentTypeError(f"expected comma-separated names, got {text!r}")
     return out
 
 
@@ -363,7 +375,8 @@ def _throughput_worker(spec: dict) -> dict:
     _set_threads(spec.get("threads"))
     N, M, B = int(spec["N"]), int(spec["M"]), int(spec["B"])
     K, T = int(spec.get("K", NUM_MODES)), int(spec.get("T", HORIZON))
-    cfg = _planner_config(spec["planner"], bool(spec.get("compile", False)))
+    overrides = {"guesses": tuple(spec["guesses"])} if spec.get("guesses") else {}
+    cfg = _planner_config(spec["planner"], bool(spec.get("compile", False)), **overrides)
     planner = Planner(cfg)
     kw = dict(num_agents=N, num_modes=K, horizon=T, num_particles=M)
     seed = int(spec.get("seed", 0))
@@ -606,10 +619,13 @@ def run_benchmark(planner: str = "probing", quick: bool = False, compile_: bool 
                   row_seconds: Optional[float] = None, max_plan_seconds: Optional[float] = None,
                   row_timeout: float = 900.0, ipopt: bool = True, ipopt_scenes: Optional[int] = None,
                   ipopt_iterations: Optional[Sequence[int]] = None, betas: Optional[Sequence[float]] = None,
-                  compile_repeats: Optional[int] = None, progress=None) -> dict:
+                  compile_repeats: Optional[int] = None, throughput_guesses: Optional[Sequence[str]] = None,
+                  progress=None) -> dict:
     """Run every section; returns the nested result dict (what ``--out`` writes).
 
     ``None`` arguments take the full-run defaults, or the ``--quick`` ones (``DEFAULTS``).
+    ``throughput_guesses``: the initial guesses of the throughput rows (default: the
+    planner's; the latency rows always use the planner's).
     ``progress``: optional callable(str) for progress lines (stderr in the CLI).
     """
     d = DEFAULTS["quick" if quick else "full"]
@@ -636,6 +652,9 @@ def run_benchmark(planner: str = "probing", quick: bool = False, compile_: bool 
     cfg = _planner_config(planner, compile_)
     results["settings"]["iterations"] = cfg.iterations
     results["settings"]["guesses"] = list(cfg.guesses)
+    if throughput_guesses:
+        _planner_config(planner, guesses=tuple(throughput_guesses))  # an unknown guess fails here, not in every row
+    results["settings"]["throughput_guesses"] = list(throughput_guesses or cfg.guesses)
 
     say(f"latency: {latency_repeats} repeats")
     t0 = time.perf_counter()
@@ -661,7 +680,8 @@ def run_benchmark(planner: str = "probing", quick: bool = False, compile_: bool 
             for b in sorted(batch_sizes):
                 spec = {"planner": planner, "compile": compile_, "N": n, "M": m, "B": b, "K": NUM_MODES,
                         "T": HORIZON, "threads": threads, "repeats": repeats, "row_seconds": row_seconds,
-                        "max_plan_seconds": max_plan_seconds, "seed": 0}
+                        "max_plan_seconds": max_plan_seconds, "seed": 0,
+                        "guesses": results["settings"]["throughput_guesses"]}
                 say(f"throughput: N={n} M={m} B={b}")
                 row = _run_worker("throughput", spec, row_timeout)
                 rows.append(row)
@@ -728,6 +748,20 @@ def _targets(r: dict) -> list[dict]:
                 "value": None if gap is None else [gap["gap_median"], gap["gap_max"]], "unit": "relative",
                 "met": None if gap is None else gap["gap_max"] <= TARGET_GAP,
                 "met_median": None if gap is None else gap["gap_median"] <= TARGET_GAP})
+    ip_ms = None
+    for e in r.get("ipopt", {}).get("by_beta", [])[:1]:  # the library default β
+        ip_ms = e["ipopt_solve_ms_median"]
+    ratio = None if ip_ms is None or lat.get("median_ms") is None else lat["median_ms"] / ip_ms
+    out.append({"target": f"one scene, median latency <= {TARGET_LATENCY_IPOPT:g}x one IPOPT solve of the no-probing "
+                          f"problem, same run ({lat.get('planner')}, {len(lat.get('guesses', []))} guesses)",
+                "value": ratio, "unit": "x IPOPT", "met": None if ratio is None else ratio <= TARGET_LATENCY_IPOPT})
+    x = row(3, 100, 1024)
+    per_scene = None if x is None or ip_ms is None else 1e3 / x["scene_plans_per_s"] / ip_ms
+    guesses = len(r["settings"].get("throughput_guesses") or r["settings"].get("guesses") or [])
+    out.append({"target": f"B=1024 (N=3, M=100), time per scene <= {TARGET_THROUGHPUT_IPOPT:g}x one IPOPT solve, "
+                          f"same run ({guesses} guesses, {r['header']['torch_threads']} threads)",
+                "value": per_scene, "unit": "x IPOPT", "estimated": None if x is None else not x["measured"],
+                "met": None if per_scene is None else per_scene <= TARGET_THROUGHPUT_IPOPT})
     x = row(7, 1000, 1024)
     out.append({"target": f"B=1024, N=7, M=1000 fits in {TARGET_MEMORY_GIB:g} GB (peak RSS)",
                 "value": None if x is None else x["peak_rss_mib"] / 1024.0, "unit": "GiB",
@@ -788,7 +822,9 @@ def format_report(r: dict) -> str:
           f"- torchprobe: commit {git.get('commit') or '?'}"
           + (f", uncommitted changes in {', '.join(mod)}" if mod else (", clean" if git else "")),
           f"- planner: {s['planner']}, iteration budget {s['iterations']}, guesses {','.join(s['guesses'])} "
-          f"({len(s['guesses'])} rows per scene), float32, compile={s['compile']}, K={s['K']}, T={s['T']}",
+          f"({len(s['guesses'])} rows per scene), float32, compile={s['compile']}, K={s['K']}, T={s['T']}"
+          + ("" if s.get("throughput_guesses", s["guesses"]) == s["guesses"] else
+             f"; throughput rows: guesses {','.join(s['throughput_guesses'])}"),
           f"- memory: {s['memory_method']}",
           ""]
 
@@ -951,6 +987,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="Adam iteration budgets of the IPOPT comparison (default: the planner default, 2x it, 100)")
     p.add_argument("--betas", type=_float_list,
                    help="barrier β of the IPOPT comparison (default: library default, 0.02)")
+    p.add_argument("--throughput-guesses", type=_str_list,
+                   help="comma-separated initial guesses of the throughput rows (default: the planner's; "
+                        "issue 17's B = 1024 target uses warm,coast)")
     p.add_argument("--out", help="write the results as JSON to this path")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
@@ -962,7 +1001,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         agents=args.agents, particles=args.particles, threads=args.threads, repeats=args.repeats,
         latency_repeats=args.latency_repeats, row_seconds=args.row_seconds, max_plan_seconds=args.max_plan_seconds,
         row_timeout=args.row_timeout, ipopt=not args.no_ipopt, ipopt_scenes=args.ipopt_scenes,
-        ipopt_iterations=args.ipopt_iterations, betas=args.betas, progress=progress)
+        ipopt_iterations=args.ipopt_iterations, betas=args.betas, throughput_guesses=args.throughput_guesses,
+        progress=progress)
     print(format_report(results), end="")
     if args.out:
         Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
