@@ -197,3 +197,30 @@ def test_what_keeps_the_torch_solve():
     assert not native_solve_applies(PlannerConfig(name="probing", compile=True), "cpu")
     assert not native_solve_applies(from_dict(PlannerConfig, {"objective": {"info": {"variant": "expected"}}}), "cpu")
     assert not native_solve_applies(PlannerConfig(name="probing"), "meta")
+
+
+@pytest.fixture
+def two_threads():
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.mark.skipif(not torch.backends.openmp.is_available(), reason="torch without OpenMP: one thread")
+def test_the_solve_runs_its_rows_on_torchs_threads(two_threads):
+    # compiled without -fopenmp, ATen's parallel_for in the kernels runs on one thread, silently
+    from torchprobe.native import load
+
+    assert load().parallel_threads(64) == 2
+    assert load().parallel_threads(1) == 1
+
+
+def test_two_threads_plan_as_one_bit_for_bit(two_threads):
+    cfg = PlannerConfig(name="probing", iterations=12, backend="native")
+    s = random_scene(6, num_agents=3, num_modes=3, horizon=25, num_particles=40, dtype=torch.float32, seed=4)
+    args = (s.ego, s.reference, s.prediction, s.belief, s.agents)
+    two = Planner(cfg).plan(*args)
+    torch.set_num_threads(1)
+    one = Planner(cfg).plan(*args)
+    assert torch.equal(two.controls, one.controls) and torch.equal(two.diagnostics.total, one.diagnostics.total)

@@ -951,6 +951,8 @@ def format_report(r: dict) -> str:
             vs = f"median {_pct(v[0])}, max {_pct(v[1])}"
         elif t["unit"] == "GiB":
             vs = f"{v:.2f} GiB"
+        elif t["unit"] in ("x IPOPT", "on / off"):  # ratios: three significant digits
+            vs = f"{v:.3g} {t['unit']}" + (" (est.)" if t.get("estimated") else "")
         else:
             vs = f"{v:.1f} {t['unit']}" + (" (est.)" if t.get("estimated") else "")
         met = "–" if t["met"] is None else ("yes" if t["met"] else "no")

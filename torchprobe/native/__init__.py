@@ -56,15 +56,16 @@ def load() -> Any:
                 import torch
 
                 # an operator library (torch.ops.torchprobe.*), not a Python module: no pybind11 to compile
-                # -fopenmp-simd: the particle loops' simd pragmas, no OpenMP runtime; -fno-trapping-math
-                # lets comparisons become selects there and -fno-math-errno sqrt an instruction (no FP traps
-                # nor errno are relied on; NaN and inf stay IEEE)
+                # -fno-trapping-math lets comparisons become selects in the simd loops and -fno-math-errno
+                # sqrt an instruction (no FP traps nor errno are relied on; NaN and inf stay IEEE)
                 digest = hashlib.sha1(b"".join(p.read_bytes() for p in _HEADERS)).hexdigest()[:16]
                 suffix, isa = isa_flags()
+                omp = openmp_flags()
                 clear_stale_lock(f"torchprobe_native{suffix}")
                 cpp_extension.load(name=f"torchprobe_native{suffix}", sources=[str(p) for p in _SOURCES],
-                                   extra_cflags=["-O3", "-fopenmp-simd", "-fno-trapping-math", "-fno-math-errno",
+                                   extra_cflags=["-O3", *omp, "-fno-trapping-math", "-fno-math-errno",
                                                  *isa, f"-DTORCHPROBE_HEADERS={digest}"],
+                                   extra_ldflags=[f for f in omp if f == "-fopenmp"],
                                    is_python_module=False, verbose=bool(os.environ.get("TORCHPROBE_NATIVE_VERBOSE")))
                 _module = torch.ops.torchprobe
             except Exception as e:  # no compiler, no ninja, a failed build: the torch path runs
@@ -112,6 +113,22 @@ def isa_flags() -> tuple[str, list[str]]:
                                                                                                          "AVX512"):
         return "_avx2", ["-mavx2", "-mfma"]
     return "", []
+
+
+def openmp_flags() -> list[str]:
+    """``-fopenmp`` where torch itself runs on OpenMP (its Linux builds), else
+    ``-fopenmp-simd`` (the simd pragmas only). ATen's ``parallel_for`` is inlined into
+    the kernels as an OpenMP parallel loop: compiled without ``-fopenmp`` it silently runs
+    on one thread whatever ``torch.set_num_threads`` says. The library then links the
+    ``libgomp.so.1`` that torch has already loaded, so the two share one thread pool and
+    one thread count."""
+    import platform
+
+    import torch
+
+    if platform.system() == "Linux" and torch.backends.openmp.is_available():
+        return ["-fopenmp"]
+    return ["-fopenmp-simd"]
 
 
 def _ninja_on_path() -> None:

@@ -688,6 +688,18 @@ std::vector<at::Tensor> adam_objective(TORCHPROBE_SOLVE_ARGS) {
 
 }  // namespace
 
+// How many threads at::parallel_for runs `rows` one-row chunks on, as the solve splits its
+// rows: torch's thread count where the library was built with OpenMP, 1 where the loop
+// was compiled serial (what tests/test_native_solve.py guards against).
+int64_t parallel_threads(int64_t rows) {
+  std::vector<char> seen(static_cast<size_t>(std::max<int64_t>(at::get_num_threads(), 1)), 0);
+  at::parallel_for(0, rows, 1, [&](int64_t r0, int64_t r1) {
+    const int64_t t = at::get_thread_num();
+    if (r1 > r0 && t >= 0 && t < static_cast<int64_t>(seen.size())) seen[t] = 1;
+  });
+  return std::count(seen.begin(), seen.end(), 1);
+}
+
 // torch.ops.torchprobe.adam_solve: best controls (R, T, 2), best objective (R,), iterations (R,),
 // converged (R,), history (iterations, R), and at the best iterate the states (R, T+1, 4), the
 // unweighted terms (R, 5: utility, safety, information, footprint, chance), risk (R, N, K, T),
@@ -707,6 +719,7 @@ TORCH_LIBRARY_FRAGMENT(torchprobe, m) {
         "Tensor? at, Tensor? velocity, Tensor? offsets, int[] steps, float[] foot_consts, int first_free, "
         "float[] consts, int[] ints, Tensor? chance_centres, Tensor? chance_extra, Tensor? chance_cov, "
         "Tensor? chance_offsets, float[] chance_consts) -> Tensor[]");
+  m.def("parallel_threads(int rows) -> int", &parallel_threads);
 }
 
 TORCH_LIBRARY_IMPL(torchprobe, CPU, m) {
