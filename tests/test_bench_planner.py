@@ -10,6 +10,7 @@ import pytest
 
 from torchprobe.bench import planner_bench
 from torchprobe.cli import build_parser
+from torchprobe.config import PlannerConfig
 
 HAVE_CASADI = importlib.util.find_spec("casadi") is not None
 
@@ -108,6 +109,24 @@ def test_unknown_throughput_guess_is_rejected_before_any_row():
     with pytest.raises(ConfigError, match="unknown guess 'wram'"):
         planner_bench.run_benchmark(quick=True, batch_sizes=[1], agents=[3], particles=[20], latency_repeats=1,
                                     ipopt=False, throughput_guesses=["warm", "wram"])
+
+
+def test_unknown_ipopt_guess_is_rejected_before_any_row():
+    from torchprobe.config import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown guess 'refrence'"):
+        planner_bench.run_benchmark(quick=True, batch_sizes=[1], agents=[3], particles=[20], latency_repeats=1,
+                                    ipopt_guesses=["refrence", "coast"])
+
+
+def test_ipopt_comparison_starts_adam_from_the_guesses_given():
+    pytest.importorskip("casadi")
+    out = planner_bench.compare_ipopt(2, budgets=[3], betas=[1.0], guesses=["reference", "coast"])
+    assert out["guesses"] == ["reference", "coast"]
+    default = planner_bench.compare_ipopt(2, budgets=[3], betas=[1.0])
+    assert default["guesses"] == list(PlannerConfig().guesses)
+    # another start, other plans: the gaps differ (3 iterations leave them far from IPOPT's optimum)
+    assert out["by_beta"][0]["budgets"][0]["gaps"] != default["by_beta"][0]["budgets"][0]["gaps"]
 
 
 def test_parsers_reject_bad_lists():

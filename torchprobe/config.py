@@ -461,9 +461,10 @@ class SafetyConfig(CheckedConfig):
     still stop, braking at its bound, behind every mode ahead of it: RSS's
     longitudinal distance with no response time), and a final check of the
     returned plan (exact oriented boxes along the horizon, and the terminal
-    condition). Where no solved plan passes, the planner drives straight ahead at a
-    constant acceleration: the first of gentle braking, holding the speed, braking at
-    the bound and clearing ahead that passes (:func:`torchprobe.planner.escape_plan`).
+    condition). Where no solved plan passes, the planner drives at a constant
+    acceleration: the first of gentle braking, holding the speed, braking at the bound
+    and clearing ahead that passes, straight ahead and then steered back to the road's
+    heading or beyond it (:func:`torchprobe.planner.escape_plan`).
     """
 
     enabled: bool = True
@@ -508,6 +509,10 @@ class SafetyConfig(CheckedConfig):
         _non_negative(path, "follower_response", self.follower_response)
 
 
+# the initial guesses planner/guesses.py builds
+PLANNER_GUESSES = ("warm", "reference", "coast", "brake", "accelerate", "left", "right")
+
+
 @dataclass(frozen=True)
 class PlannerConfig(CheckedConfig):
     """Adam MPC on the control sequence (DESIGN.md items 10-11).
@@ -524,7 +529,10 @@ class PlannerConfig(CheckedConfig):
     patience: int = 3  # ... for this many consecutive iterations
     accel_bounds: tuple[float, float] = (-5.0, 3.0)  # [m/s²]
     yaw_rate_bounds: tuple[float, float] = (-0.5, 0.5)  # [rad/s]
-    guesses: tuple[str, ...] = ("warm", "coast", "brake", "accelerate")  # initial guesses solved side by side
+    # initial guesses solved side by side (planner/guesses.py). "reference" in place of "coast"
+    # halves the objective gap to IPOPT from a cold start, but in closed loop it merged less
+    # and once into a follower (lane-change Monte Carlo, docs/performance.md): not the default
+    guesses: tuple[str, ...] = ("warm", "coast", "brake", "accelerate")
     fallback_decel: float = 3.0  # [m/s²] braking of the safe fallback plan
     compile: bool = False  # torch.compile the Adam step (eager stays the reference)
     # torchprobe.native's C++ kernels, and for probing / no_probing the whole Adam solve in one
@@ -550,7 +558,7 @@ class PlannerConfig(CheckedConfig):
                               f"{list(self.accel_bounds)}")
         if not self.guesses:
             raise ConfigError(f"{path}.guesses: expected at least one initial guess")
-        known = ("warm", "coast", "brake", "accelerate", "left", "right")
+        known = PLANNER_GUESSES
         for g in self.guesses:
             if g not in known:
                 hint = difflib.get_close_matches(g, known, n=1)

@@ -12,7 +12,7 @@ import torch
 
 from torchprobe.config import PlannerConfig, SafetyConfig
 from torchprobe.planner import Planner
-from torchprobe.planner.fallback import constant_plan, escape_plan, fallback_accels
+from torchprobe.planner.fallback import ESCAPE_TURN_TAU, constant_plan, escape_plan, fallback_accels, steered_yaw
 from torchprobe.safety.geometry import boxes_overlap
 from torchprobe.safety.layer import (agent_bodies, barrier, check_plans, cover_radius, follower_entries, footprint_margins,
                                      guarded_modes, rss_margins)
@@ -212,6 +212,45 @@ def test_escape_takes_the_first_fallback_that_passes(follower, want):
     # the check fails each fallback before it in the order
     for a in fallback_accels(3.0, 5.0, 3.0)[:fallback_accels(3.0, 5.0, 3.0).index(want)]:
         assert not bool(check_plans(constant_plan(s.ego.state, 25, 0.1, a)[1], s.prediction, CFG, 5.0, 0.1).ok[0])
+
+
+def test_steered_yaw_turns_the_heading_as_the_rollout_does():
+    # within the yaw bound the heading error decays as (1 - dt / tau)^t: checked on the rollout
+    T, dt = 25, 0.1
+    heading, target = torch.tensor([0.2, -0.1], dtype=torch.float64), torch.tensor([0.0, 0.05], dtype=torch.float64)
+    yaw = steered_yaw(heading, target, T, dt, (-0.5, 0.5))
+    assert yaw.abs().max() < 0.5  # unclamped here
+    x0 = torch.stack([torch.zeros(2), torch.zeros(2), heading, torch.full((2,), 6.0)], -1).double()
+    _, states = constant_plan(x0, T, dt, 0.0, yaw)
+    want = target[:, None] + (heading - target)[:, None] * (1 - dt / ESCAPE_TURN_TAU) ** torch.arange(T + 1)
+    assert torch.allclose(states[..., 2], want.double(), atol=1e-12)
+    # and the bound holds where the turn is steep
+    assert steered_yaw(torch.tensor([1.0]), torch.tensor([0.0]), T, dt, (-0.5, 0.5)).min() == -0.5
+
+
+def test_escape_steers_out_of_a_half_finished_merge():
+    # the ego halfway into the next lane (y = 2), heading 0.18 rad into it, between a follower
+    # 5.5 m behind and a slower leader 7.5 m ahead (lane-change Monte Carlo seed 173): every
+    # straight escape keeps driving into the lane and fails the check; turning back passes
+    s = lane_scene([(-5.5, 2.0, 6.1), (7.5, 2.0, 5.6)], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.18, 6.7))
+    accels = fallback_accels(3.0, 5.0, 3.0)
+    for a in accels:
+        assert not bool(check_plans(constant_plan(s.ego.state, 25, 0.1, a)[1], s.prediction, CFG, 5.0, 0.1).ok[0])
+    assert not bool(escape_plan(s.ego.state, s.prediction, CFG, accels, 5.0, 0.1).ok[0])
+    esc = escape_plan(s.ego.state, s.prediction, CFG, accels, 5.0, 0.1, road_heading=torch.zeros(1).double())
+    assert bool(esc.ok[0]) and not _overlaps(esc.states, s.prediction, CFG)[0]
+    assert float(esc.controls[0, 0, 1]) < 0 and float(esc.states[0, -1, 2]) <= 1e-9  # turned back to the road or past it
+    assert bool(check_plans(esc.states, s.prediction, CFG, 5.0, 0.1).ok[0])
+
+
+@pytest.mark.parametrize("follower, want", ESCAPES)
+def test_a_road_heading_changes_no_straight_escape_that_passes(follower, want):
+    x, v = follower
+    s = lane_scene([(x, 0.0, v)], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.0, 8.0))
+    a = escape_plan(s.ego.state, s.prediction, CFG, fallback_accels(3.0, 5.0, 3.0), 5.0, 0.1)
+    b = escape_plan(s.ego.state, s.prediction, CFG, fallback_accels(3.0, 5.0, 3.0), 5.0, 0.1,
+                    road_heading=torch.full((1,), 0.3).double())
+    assert torch.equal(a.controls, b.controls) and torch.equal(a.states, b.states) and float(b.accel[0]) == want
 
 
 def test_escape_keeps_out_of_a_crossing_car_before_it_keeps_the_stop_distance():

@@ -551,12 +551,14 @@ def _worker_main(payload: str) -> int:
 
 
 def compare_ipopt(num_scenes: int = 20, budgets: Optional[Sequence[int]] = None,
-                  betas: Optional[Sequence[float]] = None, seed: int = 1000) -> dict:
+                  betas: Optional[Sequence[float]] = None, seed: int = 1000,
+                  guesses: Optional[Sequence[str]] = None) -> dict:
     """No-probing Adam plans vs IPOPT's optimum on the same float64 scenes (B = 1 each).
 
-    IPOPT starts from zero controls; both plans are scored by the planner's own torch
-    objective (``Objective.from_config(cfg.effective_objective())``) on the same
-    PreparedScene. Per (β, budget): median plan time, median / max relative gap.
+    IPOPT starts from zero controls; Adam from ``guesses`` (default: the planner's), no
+    warm start; both plans are scored by the planner's own torch objective
+    (``Objective.from_config(cfg.effective_objective())``) on the same PreparedScene.
+    Per (β, budget): median plan time, median / max relative gap.
     """
     import torch
 
@@ -568,15 +570,17 @@ def compare_ipopt(num_scenes: int = 20, budgets: Optional[Sequence[int]] = None,
     from .ipopt import solve_no_probing_ipopt
 
     default_its = PlannerConfig().iterations
+    guesses = tuple(guesses or PlannerConfig().guesses)
     budgets = sorted(set(budgets or [default_its, 2 * default_its, 100]))
     betas = list(betas or [ObjectiveConfig().barrier.beta, TABLE_I_BETA])
     scenes = [random_scene(1, dtype=torch.float64, seed=seed + s) for s in range(num_scenes)]
     out = {"scenes": num_scenes, "N": 3, "K": NUM_MODES, "M": 100, "T": HORIZON, "dtype": "float64",
-           "default_iterations": default_its, "ipopt_start": "zero controls", "by_beta": []}
+           "default_iterations": default_its, "ipopt_start": "zero controls", "guesses": list(guesses),
+           "by_beta": []}
     for beta in betas:
         obj_cfg = dataclasses.replace(ObjectiveConfig(), barrier=dataclasses.replace(BarrierConfig(), beta=beta))
         # the problem IPOPT solves: the objective alone, without the safety layer's term and check
-        base = PlannerConfig(name="no_probing", objective=obj_cfg, safety=SafetyConfig(enabled=False))
+        base = PlannerConfig(name="no_probing", objective=obj_cfg, safety=SafetyConfig(enabled=False), guesses=guesses)
         oc = base.effective_objective()
         objective = Objective.from_config(oc)
         prepared = [prepare_scene(sc.ego, sc.reference, sc.prediction, oc) for sc in scenes]
@@ -620,12 +624,13 @@ def run_benchmark(planner: str = "probing", quick: bool = False, compile_: bool 
                   row_timeout: float = 900.0, ipopt: bool = True, ipopt_scenes: Optional[int] = None,
                   ipopt_iterations: Optional[Sequence[int]] = None, betas: Optional[Sequence[float]] = None,
                   compile_repeats: Optional[int] = None, throughput_guesses: Optional[Sequence[str]] = None,
-                  progress=None) -> dict:
+                  ipopt_guesses: Optional[Sequence[str]] = None, progress=None) -> dict:
     """Run every section; returns the nested result dict (what ``--out`` writes).
 
     ``None`` arguments take the full-run defaults, or the ``--quick`` ones (``DEFAULTS``).
     ``throughput_guesses``: the initial guesses of the throughput rows (default: the
-    planner's; the latency rows always use the planner's).
+    planner's; the latency rows always use the planner's); ``ipopt_guesses``: Adam's in the
+    IPOPT comparison (default: the planner's).
     ``progress``: optional callable(str) for progress lines (stderr in the CLI).
     """
     d = DEFAULTS["quick" if quick else "full"]
@@ -655,6 +660,8 @@ def run_benchmark(planner: str = "probing", quick: bool = False, compile_: bool 
     if throughput_guesses:
         _planner_config(planner, guesses=tuple(throughput_guesses))  # an unknown guess fails here, not in every row
     results["settings"]["throughput_guesses"] = list(throughput_guesses or cfg.guesses)
+    if ipopt_guesses:
+        _planner_config("no_probing", guesses=tuple(ipopt_guesses))
 
     say(f"latency: {latency_repeats} repeats")
     t0 = time.perf_counter()
@@ -707,7 +714,7 @@ def run_benchmark(planner: str = "probing", quick: bool = False, compile_: bool 
     else:
         say(f"ipopt: {ipopt_scenes} scenes")
         t0 = time.perf_counter()
-        results["ipopt"] = compare_ipopt(ipopt_scenes, ipopt_iterations, betas)
+        results["ipopt"] = compare_ipopt(ipopt_scenes, ipopt_iterations, betas, guesses=ipopt_guesses)
         results["ipopt"]["section_s"] = time.perf_counter() - t0
 
     results["targets"] = _targets(results)
@@ -926,7 +933,8 @@ def format_report(r: dict) -> str:
     else:
         L += [f"{ip['scenes']} scenes random_scene(1, N={ip['N']}, K={ip['K']}, T={ip['T']}, {ip['dtype']}); "
               f"IPOPT (exact Hessian, multiple shooting) from {ip['ipopt_start']}; both plans scored by the same torch "
-              f"objective. gap = (J_adam - J_ipopt)/|J_ipopt|; negative: Adam beat IPOPT's local optimum. "
+              f"objective; Adam from the guesses {','.join(ip.get('guesses', []))}. gap = (J_adam - J_ipopt)/|J_ipopt|; "
+              f"negative: Adam beat IPOPT's local optimum. "
               f"Budget {ip['default_iterations']} is the planner's default.",
               "",
               "| β | Adam iterations | IPOPT solve [ms] (median) | IPOPT build [ms] | IPOPT success | torch plan [ms] "
@@ -992,6 +1000,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--throughput-guesses", type=_str_list,
                    help="comma-separated initial guesses of the throughput rows (default: the planner's; "
                         "issue 17's B = 1024 target uses warm,coast)")
+    p.add_argument("--ipopt-guesses", type=_str_list,
+                   help="comma-separated initial guesses of Adam in the IPOPT comparison (default: the planner's; "
+                        "reference,coast,brake,accelerate starts from each reference's own controls)")
     p.add_argument("--out", help="write the results as JSON to this path")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
@@ -1004,7 +1015,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         latency_repeats=args.latency_repeats, row_seconds=args.row_seconds, max_plan_seconds=args.max_plan_seconds,
         row_timeout=args.row_timeout, ipopt=not args.no_ipopt, ipopt_scenes=args.ipopt_scenes,
         ipopt_iterations=args.ipopt_iterations, betas=args.betas, throughput_guesses=args.throughput_guesses,
-        progress=progress)
+        ipopt_guesses=args.ipopt_guesses, progress=progress)
     print(format_report(results), end="")
     if args.out:
         Path(args.out).write_text(json.dumps(results, indent=2) + "\n")

@@ -168,8 +168,8 @@ class Planner:
             solved = with_mode_probs(repeat_scene(scene, C), candidate_probs.reshape(B * C, N, K).to(dtype))
         per = B * C * G // solved.batch_size
         ref_rows = reference.repeat_interleave(G, dim=1).reshape(B * C * G, T + 1, 4)
-        u0 = initial_guesses(cfg.guesses, warm_start, B, T, cfg.accel_bounds, cfg.yaw_rate_bounds, dtype, device)
-        u0 = u0[:, None].expand(B, C, G, T, 2).reshape(B * C * G, T, 2)
+        u0 = initial_guesses(cfg.guesses, warm_start, B, T, cfg.accel_bounds, cfg.yaw_rate_bounds, dtype, device,
+                             reference=reference, dt=oc.dt).reshape(B * C * G, T, 2)
 
         bounds = torch.tensor([cfg.accel_bounds, cfg.yaw_rate_bounds], dtype=dtype, device=device)
         if native_solve_applies(cfg, device):  # the whole solve in one C++ call; _solve is its reference
@@ -264,7 +264,8 @@ class Planner:
         idx = torch.nonzero(unsafe).flatten()
         p = scene.prediction
         esc = escape_plan(scene.state0[idx], GaussianMixture(p.means[idx], p.covs[idx], p.probs[idx], p.mask[idx]),
-                          cfg.safety, fallback_accels(decel, brake, cfg.accel_bounds[1]), brake, scene.cfg.dt)
+                          cfg.safety, fallback_accels(decel, brake, cfg.accel_bounds[1]), brake, scene.cfg.dt,
+                          road_heading=scene.reference[idx, 0, 2], yaw_bounds=cfg.yaw_rate_bounds)
         controls, states, ok, margin = controls.clone(), states.clone(), ok.clone(), margin.clone()
         controls[idx], states[idx], ok[idx], margin[idx] = esc.controls, esc.states, esc.ok, esc.margin
         return controls, states, unsafe, ok, margin
