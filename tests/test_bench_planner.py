@@ -127,6 +127,9 @@ def test_ipopt_comparison_starts_adam_from_the_guesses_given():
     assert default["guesses"] == list(PlannerConfig().guesses)
     # another start, other plans: the gaps differ (3 iterations leave them far from IPOPT's optimum)
     assert out["by_beta"][0]["budgets"][0]["gaps"] != default["by_beta"][0]["budgets"][0]["gaps"]
+    # the gap target names a start other than the default planner's
+    assert "guesses reference,coast" in planner_bench._gap_target(out)
+    assert "guesses" not in planner_bench._gap_target(default)
 
 
 def test_parsers_reject_bad_lists():

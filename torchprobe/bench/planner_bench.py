@@ -723,6 +723,18 @@ def run_benchmark(planner: str = "probing", quick: bool = False, compile_: bool 
     return results
 
 
+def _gap_target(ip: dict) -> str:
+    """The gap target's label for an IPOPT comparison ``ip``: the target is the default
+    planner's, so it names the guesses where ``--ipopt-guesses`` changed Adam's start."""
+    from ..config import PlannerConfig
+
+    beta = ip["by_beta"][0]["beta"] if ip.get("by_beta") else None
+    default = list(PlannerConfig().guesses)
+    start = "" if ip.get("guesses", default) == default else f", guesses {','.join(ip['guesses'])}"
+    return (f"objective gap to IPOPT <= {100 * TARGET_GAP:g} % (no probing, β={_f(beta, '{:g}')}, "
+            f"default budget{start}; median, max)")
+
+
 def _targets(r: dict) -> list[dict]:
     """The issue's targets, measured against this run (None where the run lacks the row)."""
     out = []
@@ -749,9 +761,7 @@ def _targets(r: dict) -> list[dict]:
         for bud in e["budgets"]:
             if bud["default"] and gap is None:  # the first beta is the library default
                 gap = bud
-    beta = ip["by_beta"][0]["beta"] if ip.get("by_beta") else None
-    out.append({"target": f"objective gap to IPOPT <= {100 * TARGET_GAP:g} % (no probing, β={_f(beta, '{:g}')}, "
-                          "default budget; median, max)",
+    out.append({"target": _gap_target(ip),
                 "value": None if gap is None else [gap["gap_median"], gap["gap_max"]], "unit": "relative",
                 "met": None if gap is None else gap["gap_max"] <= TARGET_GAP,
                 "met_median": None if gap is None else gap["gap_median"] <= TARGET_GAP})
