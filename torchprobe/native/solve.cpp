@@ -61,10 +61,10 @@ struct Work {
   // ref_row, whose reference stays the same over its iterations (row_setup): ref_trig the
   // reference headings' cos and sin (T, 2), riskpos its positions (T, 2)
   // lam, g: the chance term's multipliers and margins (N, K, T), the row's own; c_scratch its per-step work
-  // dd, dth: the information term's distance derivatives (K, T each, x and y); plan_xy, ginfo
+  // ddx, ddy: the information term's distance derivatives (K, T each, x and y); plan_xy, ginfo
   // its positions and gradient (2, T)
   std::vector<scalar_t> u, tz, x, trig, ref_trig, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, scratch, gk,
-      gd, dd, dth, plan_xy, ginfo, lam, g, c_scratch;
+      gd, ddx, ddy, plan_xy, ginfo, lam, g, c_scratch;
   std::vector<char> clamp;
   // the latest evaluation's unweighted terms (utility, safety, information, footprint, chance),
   // largest chance-constraint violation and Info^i per agent (N): what the planner reports
@@ -74,7 +74,7 @@ struct Work {
   Work(const Problem<scalar_t>& p)
       : u(p.T * 2), tz(p.T * 2), x((p.T + 1) * 4), trig((p.T + 1) * 2), ref_trig(p.T * 2), G(p.T * 4), Gu(p.T * 2),
         gpos(p.T * 2), gfoot(p.T * 4), risk(p.N * p.K * p.T), riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M),
-        qq(p.K * p.M), scratch(3 * p.M), gk(p.K), gd(p.K), dd(p.K * p.T), dth(p.K * p.T), plan_xy(2 * p.T),
+        qq(p.K * p.M), scratch(3 * p.M), gk(p.K), gd(p.K), ddx(p.K * p.T), ddy(p.K * p.T), plan_xy(2 * p.T),
         ginfo(2 * p.T),
         lam(p.c_centres ? p.N * p.K * p.T : 0), g(p.c_centres ? p.N * p.K * p.T : 0),
         c_scratch(p.c_centres ? (2 * p.c_circles + 5) * p.T : 0), clamp(p.T),
@@ -314,8 +314,8 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       const scalar_t inv_cap = scalar_t(1) / p.d_max;
       for (int64_t k = 0; k < K; ++k) {
         scalar_t acc = 0;
-        scalar_t* fx = w.dd.data() + k * T;
-        scalar_t* fy = w.dth.data() + k * T;
+        scalar_t* fx = w.ddx.data() + k * T;
+        scalar_t* fy = w.ddy.data() + k * T;
         const scalar_t* mk = mu + k * T * 2;
 #pragma omp simd reduction(+ : acc)
         for (int64_t t = 0; t < T; ++t) {
@@ -341,8 +341,8 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       for (int64_t k = 0; k < K; ++k) {
         const scalar_t gdk = w.gd[k];
         if (gdk == 0) continue;
-        const scalar_t* fx = w.dd.data() + k * T;
-        const scalar_t* fy = w.dth.data() + k * T;
+        const scalar_t* fx = w.ddx.data() + k * T;
+        const scalar_t* fy = w.ddy.data() + k * T;
 #pragma omp simd
         for (int64_t t = 0; t < T; ++t) {
           gx[t] += gdk * fx[t];

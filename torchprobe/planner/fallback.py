@@ -2,7 +2,6 @@
 anything non-finite, and the safety layer's escapes when no solved plan passed its check."""
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -11,6 +10,7 @@ import torch
 from ..config import SafetyConfig
 from ..dynamics import rollout
 from ..safety.layer import agent_bodies, check_plans
+from ..tracking import wrap_angle
 from ..types import GaussianMixture
 
 Tensor = torch.Tensor
@@ -74,7 +74,7 @@ _ALIGNED = 0.02
 def steered_yaw(heading: Tensor, target: Tensor, horizon: int, dt: float, yaw_bounds: tuple[float, float]) -> Tensor:
     """Yaw rates (B, T) that turn ``heading (B,)`` to ``target (B,)`` [rad], the error
     decaying with :data:`ESCAPE_TURN_TAU`, within ``yaw_bounds``."""
-    err = torch.remainder(heading - target + math.pi, 2 * math.pi) - math.pi
+    err = wrap_angle(heading - target)
     decay = (1 - dt / ESCAPE_TURN_TAU) ** torch.arange(horizon, dtype=heading.dtype, device=heading.device)
     return (-(err[:, None] * decay) / ESCAPE_TURN_TAU).clamp(*yaw_bounds)
 
@@ -104,7 +104,7 @@ def escape_plan(state0: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
     if road_heading is not None:
         road = road_heading.to(state0)
         heading = torch.where(torch.isfinite(state0[:, 2]), state0[:, 2], road)
-        err = torch.remainder(heading - road + math.pi, 2 * math.pi) - math.pi
+        err = wrap_angle(heading - road)
         away = torch.where(err.abs() > _ALIGNED, -torch.sign(err) * RETREAT_HEADING, torch.zeros_like(err))
         yaws += [steered_yaw(heading, road, T, dt, yaw_bounds), steered_yaw(heading, road + away, T, dt, yaw_bounds)]
     us, xs, res = [], [], []

@@ -5,10 +5,11 @@ several starts per scene is nearly free here, so the planner keeps the best.
 """
 from __future__ import annotations
 
-import math
 from typing import Optional
 
 import torch
+
+from ..tracking import wrap_angle
 
 Tensor = torch.Tensor
 
@@ -28,9 +29,8 @@ def reference_controls(reference: Tensor, dt: float, accel_bounds: tuple[float, 
     bounds. Exact for a reference rolled out from controls inside them.
     reference: (..., T+1, 4) [x, y, heading, speed] -> (..., T, 2) [acceleration, yaw rate]
     """
-    step = (reference[..., 1:, :] - reference[..., :-1, :])[..., [3, 2]]  # (..., T, 2): dv, dθ
-    turn = step[..., 1]
-    turn -= 2 * math.pi * torch.floor(turn / (2 * math.pi) + 0.5)
+    step = (reference[..., 1:, :] - reference[..., :-1, :])[..., [3, 2]]  # (..., T, 2): dv, dθ (a copy)
+    step[..., 1] = wrap_angle(step[..., 1])
     (lo, hi), (ylo, yhi) = accel_bounds, yaw_bounds
     c = torch.tensor([0.5 * (lo + hi), 0.5 * (ylo + yhi)], dtype=step.dtype, device=step.device)
     h = _INSIDE * torch.tensor([0.5 * (hi - lo), 0.5 * (yhi - ylo)], dtype=step.dtype, device=step.device)
@@ -53,7 +53,7 @@ def initial_guesses(names: tuple[str, ...], warm_start: Tensor | None, batch_siz
     t = torch.arange(T, device=device)
     doublet = torch.where(t < T // 2, 1.0, -1.0).to(dtype)
     ref_u = None
-    if reference is not None:
+    if reference is not None and "reference" in names:
         ref_u = reference_controls(reference.to(dtype=dtype, device=device), dt, accel_bounds, yaw_bounds)
     out = []
     for name in names:
