@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from torchprobe.dynamics import rollout, rollout_loop
+from torchprobe.dynamics import applied_controls, rollout, rollout_loop, yaw_authority
 
 
-def python_rollout(state0, controls, dt=0.1, clamp_speed=True):
+def python_rollout(state0, controls, dt=0.1, clamp_speed=True, turn_speed=0.0):
     """Plain float64 Python loop, scene by scene, step by step:
-    x+ = x + dt [v cos th, v sin th, w, a], speed clamped at 0 after each step."""
+    x+ = x + dt [v cos th, v sin th, s(v) w, a], speed clamped at 0 after each step,
+    s(v) = min(1, max(v, 0) / turn_speed) (1 without a turn speed)."""
     state0 = np.asarray(state0, dtype=np.float64)
     controls = np.asarray(controls, dtype=np.float64)
     B, T, _ = controls.shape
@@ -22,6 +23,8 @@ def python_rollout(state0, controls, dt=0.1, clamp_speed=True):
         out[b, 0] = (x, y, th, v)
         for t in range(T):
             a, w = float(controls[b, t, 0]), float(controls[b, t, 1])
+            if turn_speed > 0:
+                w *= min(max(v, 0.0) / turn_speed, 1.0)
             x, y, th, v = (x + dt * v * math.cos(th), y + dt * v * math.sin(th), th + dt * w, v + dt * a)
             if clamp_speed and v < 0.0:
                 v = 0.0
@@ -165,3 +168,62 @@ def test_negative_initial_speed(dtype):
     got = rollout(torch.tensor(state0, dtype=dtype), torch.tensor(controls, dtype=dtype))
     np.testing.assert_allclose(got[:, 0].double().numpy(), state0, **TOL[dtype])
     np.testing.assert_allclose(got.double().numpy(), ref, **TOL[dtype])
+
+
+# ---------------------------------------------------------------- the yaw authority
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("turn_speed", [0.0, 2.8, 7.0])
+def test_turn_speed_rollout_matches_python_loop(rng, dtype, turn_speed):
+    # speeds from 0 to 10 m/s, braking to standstill and starting again: every branch of s(v)
+    state0, controls = _random_inputs(rng, 16, 25, brake=True)
+    state0[:4, 3] = [0.0, 0.5, 2.8, 7.0]
+    ref = python_rollout(state0, controls, turn_speed=turn_speed)
+    for fn in (rollout, rollout_loop):
+        got = fn(torch.tensor(state0, dtype=dtype), torch.tensor(controls, dtype=dtype), turn_speed=turn_speed)
+        np.testing.assert_allclose(got.double().numpy(), ref, **TOL[dtype])
+
+
+def test_yaw_authority_closed_form():
+    v = torch.tensor([-1.0, 0.0, 0.7, 1.4, 2.8, 5.0], dtype=torch.float64)
+    torch.testing.assert_close(yaw_authority(v, 2.8), torch.tensor([0.0, 0.0, 0.25, 0.5, 1.0, 1.0],
+                                                                  dtype=torch.float64))
+    assert torch.equal(yaw_authority(v, 0.0), torch.ones_like(v))
+
+
+def test_a_standstill_cannot_turn_and_turning_grows_with_speed():
+    """At rest with full yaw the heading stays; accelerating from rest at a m/s², the heading
+    after T steps is dt Σ_t ω min(1, a t dt / v_turn) (written out)."""
+    dt, T, w, a, vt = 0.1, 25, 0.5, 2.0, 2.8
+    s0 = torch.tensor([[0.0, 0.0, 0.3, 0.0]], dtype=torch.float64)
+    u = torch.zeros(1, T, 2, dtype=torch.float64)
+    u[..., 1] = w
+    held = rollout(s0, u, dt, turn_speed=vt)
+    assert torch.all(held[0, :, 2] == 0.3) and torch.all(held[0, :, :2] == 0)
+    u[..., 0] = a
+    go = rollout(s0, u, dt, turn_speed=vt)
+    expect = 0.3 + dt * sum(w * min(1.0, a * t * dt / vt) for t in range(T))
+    assert float(go[0, -1, 2]) == pytest.approx(expect, rel=1e-12)
+    assert float(go[0, -1, 2]) < 0.3 + dt * T * w  # the unicycle would turn more
+
+
+def test_applied_controls_roll_out_to_the_same_states(rng):
+    state0, controls = _random_inputs(rng, 8, 25, brake=True)
+    s0, u = torch.tensor(state0), torch.tensor(controls)
+    states = rollout(s0, u, 0.1, turn_speed=2.8)
+    applied = applied_controls(u, states, 2.8)
+    torch.testing.assert_close(rollout(s0, applied, 0.1), states, rtol=1e-12, atol=1e-12)
+    # |applied yaw| <= the bound scaled by v / v_turn; acceleration unchanged
+    assert torch.all(applied[..., 1].abs() <= 0.5 * (states[:, :-1, 3] / 2.8).clamp(max=1.0) + 1e-12)
+    assert torch.equal(applied[..., 0], u[..., 0])
+
+
+def test_turn_speed_rollout_gradcheck_below_and_above_the_turn_speed():
+    g = torch.Generator().manual_seed(1)
+    # 1.0 and 2.0 m/s stay below 2.8 over 6 steps of |a| <= 1; 6 m/s above it
+    state0 = torch.tensor([[0.5, -0.2, 0.3, 1.0], [0.0, 1.0, -0.4, 2.0], [0.0, 0.0, 0.1, 6.0]],
+                          dtype=torch.float64, requires_grad=True)
+    controls = (0.4 * torch.randn(3, 6, 2, generator=g, dtype=torch.float64)).requires_grad_()
+    assert torch.autograd.gradcheck(lambda s, u: rollout(s, u, 0.1, turn_speed=2.8), (state0, controls),
+                                    eps=1e-6, atol=1e-6)

@@ -74,6 +74,26 @@ def test_objective_and_gradient_equal_autograd(name, variant):
         assert torch.allclose(g_n, g_a, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("name", ["probing", "no_probing", "cc_mpc"])
+def test_objective_and_gradient_equal_autograd_where_the_yaw_authority_binds(name):
+    """Starts from 0 to 2.6 m/s (below the turn speed), standstills included: the applied
+    yaw rate, its control cost and the speed's share of the heading's gradient."""
+    cfg = _cfg(name, {})
+    assert cfg.objective.turn_speed > 0
+    for seed in range(2):
+        s = random_scene(4, num_agents=3, num_modes=3, horizon=25, num_particles=40, dtype=torch.float64, seed=seed)
+        st = s.ego.state.clone()
+        st[:, 3] = torch.tensor([0.0, 0.8, 1.7, 2.6], dtype=torch.float64)
+        s = dataclasses.replace(s, ego=EgoState(st))
+        scene, rows = _rows(cfg, s)
+        z = torch.randn(8, 25, 2, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+        bounds = _bounds(cfg, torch.float64)
+        f_n, g_n = native_objective(cfg, scene, rows, z, bounds)
+        f_a, g_a = _autograd(cfg, rows, z, bounds)
+        assert torch.allclose(f_n, f_a, rtol=1e-12, atol=1e-10)
+        assert torch.allclose(g_n, g_a, rtol=1e-9, atol=1e-9)
+
+
 def test_gradient_equals_central_differences_with_every_term_active():
     # a car close ahead in the lane: the footprint and the RSS term cost something,
     # the soft barrier and the information term too

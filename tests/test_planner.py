@@ -202,8 +202,48 @@ def test_bounds_hold_and_warm_start_is_used():
     warm = shift_controls(u)
     assert torch.equal(warm[:, :-1], u[:, 1:]) and torch.equal(warm[:, -1], u[:, -1])
     # with only the warm guess and no iterations to speak of, the plan stays at the warm start
+    # (as applied: where the plan slows below the turn speed, its yaw rate shrinks with the speed)
+    from torchprobe.dynamics import applied_controls
+
     r2 = plan(dataclasses.replace(cfg, iterations=1, lr=1e-9, guesses=("warm",)), s, warm_start=warm)
-    torch.testing.assert_close(r2.controls, warm, atol=1e-3, rtol=0)
+    torch.testing.assert_close(r2.controls, applied_controls(warm, r2.states, cfg.objective.turn_speed),
+                               atol=1e-3, rtol=0)
+
+
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_a_slow_ego_is_sent_the_yaw_rate_its_model_applied(backend):
+    """Below the turn speed the plan's yaw rates are the commanded ones times v / v_turn:
+    rolled out as a plain unicycle they give the plan's states, and none exceeds the bound
+    scaled by the speed (a car at rest is sent no yaw)."""
+    from torchprobe.dynamics import rollout
+    from torchprobe.planner.native_solve import native_solve_applies
+    from torchprobe.types import EgoState
+
+    cfg = PlannerConfig(name="no_probing", iterations=15, backend=backend)
+    if backend == "native" and not native_solve_applies(cfg, "cpu"):
+        pytest.skip("native kernels unavailable")
+    s = random_scene(3, seed=5)
+    st = s.ego.state.clone()
+    st[:, 2] = torch.tensor([0.3, -0.2, 0.25])  # heading off the road: the plan wants to turn
+    st[:, 3] = torch.tensor([0.0, 1.0, 2.0])
+    s = dataclasses.replace(s, ego=EgoState(st))
+    r = plan(cfg, s)
+    vt = cfg.objective.turn_speed
+    torch.testing.assert_close(rollout(s.ego.state, r.controls, cfg.objective.dt), r.states, rtol=1e-5, atol=1e-5)
+    bound = max(abs(b) for b in cfg.yaw_rate_bounds) * (r.states[:, :-1, 3] / vt).clamp(max=1.0)
+    assert (r.controls[..., 1].abs() <= bound + 1e-6).all()
+    assert float(r.controls[0, 0, 1]) == 0.0  # at rest
+    assert float(r.controls[..., 1].abs().max()) > 0.01  # and it does turn once moving
+
+
+def test_turn_speed_needs_yaw_bounds_around_zero():
+    from torchprobe.config import ConfigError, from_dict
+
+    with pytest.raises(ConfigError, match="yaw_rate_bounds.*turn_speed"):
+        from_dict(PlannerConfig, {"yaw_rate_bounds": [0.1, 0.5]})
+    from_dict(PlannerConfig, {"yaw_rate_bounds": [0.1, 0.5], "objective": {"turn_speed": 0.0}})
+    with pytest.raises(ConfigError, match="turn_speed"):
+        from_dict(PlannerConfig, {"objective": {"turn_speed": -1.0}})
 
 
 def test_candidate_references_in_one_batch():

@@ -217,6 +217,11 @@ class ObjectiveConfig(CheckedConfig):
     alpha3: float = 100.0
     dt: float = 0.1  # [s] step
     horizon: int = 25  # T steps (2.5 s, Table I)
+    # [m/s] below this speed the yaw rate a plan gets shrinks in proportion to the speed
+    # (dynamics.yaw_authority; 0: the paper's unicycle, which turns on the spot). The
+    # scenes' ego, a 5 m kinematic bicycle steering ±45°, turns at most 0.179 v rad/s:
+    # the 0.5 rad/s bound from 2.8 m/s up
+    turn_speed: float = 2.8
     risk: RiskConfig = field(default_factory=RiskConfig)
     barrier: BarrierConfig = field(default_factory=BarrierConfig)
     utility: UtilityConfig = field(default_factory=UtilityConfig)
@@ -228,6 +233,7 @@ class ObjectiveConfig(CheckedConfig):
             _non_negative(path, name, getattr(self, name))
         _positive(path, "dt", self.dt)
         _positive(path, "horizon", self.horizon)
+        _non_negative(path, "turn_speed", self.turn_speed)
 
 
 # --------------------------------------------------------------------------- agents
@@ -553,6 +559,9 @@ class PlannerConfig(CheckedConfig):
             lo, hi = getattr(self, name)
             if not lo < hi:
                 raise ConfigError(f"{path}.{name}: expected low < high, got {[lo, hi]}")
+        if self.objective.turn_speed > 0 and not self.yaw_rate_bounds[0] <= 0 <= self.yaw_rate_bounds[1]:
+            raise ConfigError(f"{path}.yaw_rate_bounds: with objective.turn_speed > 0 the bounds must contain 0 "
+                              f"(a standstill turns at 0 rad/s), got {list(self.yaw_rate_bounds)}")
         if self.safety.enabled and not self.accel_bounds[0] < 0:
             raise ConfigError(f"{path}.accel_bounds: the safety layer needs a braking bound below 0 m/s², got "
                               f"{list(self.accel_bounds)}")

@@ -1,6 +1,14 @@
 """Ego dynamics (DESIGN.md item 1): Euler-discretised unicycle,
 
-    x+ = x + dt * [v cos θ, v sin θ, ω, a],   state [x, y, θ, v], control [a, ω].
+    x+ = x + dt * [v cos θ, v sin θ, s(v) ω, a],   state [x, y, θ, v], control [a, ω],
+
+with the yaw authority s(v) = min(1, v / turn_speed) (1 when ``turn_speed`` is 0, the
+paper's unicycle). A car cannot turn on the spot: the scenes' ego, a kinematic
+bicycle, turns at most at v sin β_max / (L/2), and a unicycle that believes it can
+straighten at a standstill stopped at the intersection's line with its nose in the
+crossing traffic's sweep (docs/planners.md). The planner's controls are the commanded
+[a, ω]; :func:`applied_controls` gives the [a, s(v) ω] the model actually applies, which
+is what the vehicle is sent.
 
 The rollout is vectorised over time with cumulative sums instead of a Python
 loop over T (about 4x faster at T = 25 on CPU, and one autograd node per op
@@ -34,15 +42,37 @@ def _reflected_cumsum(v0: Tensor, dv: Tensor) -> Tensor:
     return torch.cat([v0[..., None], s - low], dim=-1)
 
 
-def rollout(state0: Tensor, controls: Tensor, dt: float = 0.1, clamp_speed: bool = True) -> Tensor:
+def yaw_authority(speed: Tensor, turn_speed: float) -> Tensor:
+    """s(v) = min(1, v / turn_speed), the fraction of the commanded yaw rate the car
+    turns at speed ``speed (...)`` [m/s] (all of it when ``turn_speed`` is 0). Negative
+    speeds count as 0."""
+    if turn_speed <= 0:
+        return torch.ones_like(speed)
+    return (speed.clamp(min=0.0) / turn_speed).clamp(max=1.0)
+
+
+def applied_controls(controls: Tensor, states: Tensor, turn_speed: float) -> Tensor:
+    """The controls (B, T, 2) the model applies along ``states (B, T+1, 4)``, the rollout
+    of the commanded ``controls (B, T, 2)``: the yaw rate times s(v_t). Rolling them out
+    with ``turn_speed`` 0 gives the same states."""
+    if turn_speed <= 0:
+        return controls
+    s = yaw_authority(states[..., :-1, 3], turn_speed)
+    return torch.stack([controls[..., 0], controls[..., 1] * s], dim=-1)
+
+
+def rollout(state0: Tensor, controls: Tensor, dt: float = 0.1, clamp_speed: bool = True,
+            turn_speed: float = 0.0) -> Tensor:
     """Roll the ego dynamics forward.
 
     Args:
         state0: (B, S=4) initial states [x, y, heading, speed].
-        controls: (B, T, U=2) [acceleration, yaw rate].
+        controls: (B, T, U=2) commanded [acceleration, yaw rate].
         dt: step [s].
         clamp_speed: keep speed >= 0 exactly as a step-by-step ``max(0, ·)`` would
             (the car stops instead of reversing; highway-env's ego would reverse).
+        turn_speed: [m/s] below it the yaw rate applied shrinks with the speed
+            (:func:`yaw_authority`); 0: the unicycle turns at any speed.
 
     Returns:
         states: (B, T+1, S=4), ``states[:, 0] == state0``.
@@ -50,11 +80,13 @@ def rollout(state0: Tensor, controls: Tensor, dt: float = 0.1, clamp_speed: bool
     x0, y0, th0, v0 = state0.unbind(-1)
     acc, yaw = controls.unbind(-1)
     zero = torch.zeros_like(x0)[..., None]
-    th = th0[..., None] + dt * torch.cat([zero, torch.cumsum(yaw, dim=-1)], dim=-1)  # (B, T+1)
     if clamp_speed:
         v = _reflected_cumsum(v0, dt * acc)
     else:
         v = v0[..., None] + dt * torch.cat([zero, torch.cumsum(acc, dim=-1)], dim=-1)
+    if turn_speed > 0:
+        yaw = yaw * yaw_authority(v[..., :-1], turn_speed)
+    th = th0[..., None] + dt * torch.cat([zero, torch.cumsum(yaw, dim=-1)], dim=-1)  # (B, T+1)
     # position at t+1 uses speed and heading at t (explicit Euler)
     vx = v[..., :-1] * torch.cos(th[..., :-1])
     vy = v[..., :-1] * torch.sin(th[..., :-1])
@@ -63,7 +95,8 @@ def rollout(state0: Tensor, controls: Tensor, dt: float = 0.1, clamp_speed: bool
     return torch.stack([x, y, th, v], dim=-1)
 
 
-def rollout_loop(state0: Tensor, controls: Tensor, dt: float = 0.1, clamp_speed: bool = True) -> Tensor:
+def rollout_loop(state0: Tensor, controls: Tensor, dt: float = 0.1, clamp_speed: bool = True,
+                 turn_speed: float = 0.0) -> Tensor:
     """Reference step-by-step rollout (same signature as :func:`rollout`).
 
     Kept as the independent reference the tests compare :func:`rollout` against.
@@ -73,6 +106,8 @@ def rollout_loop(state0: Tensor, controls: Tensor, dt: float = 0.1, clamp_speed:
     for t in range(controls.shape[-2]):
         x, y, th, v = s.unbind(-1)
         a, w = controls[..., t, :].unbind(-1)
+        if turn_speed > 0:
+            w = w * torch.minimum(torch.clamp(v, min=0.0) / turn_speed, torch.ones_like(v))
         v_next = v + dt * a
         if clamp_speed:
             v_next = v_next.clamp(min=0.0)

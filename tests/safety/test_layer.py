@@ -228,6 +228,19 @@ def test_steered_yaw_turns_the_heading_as_the_rollout_does():
     assert steered_yaw(torch.tensor([1.0]), torch.tensor([0.0]), T, dt, (-0.5, 0.5)).min() == -0.5
 
 
+def test_a_steered_escape_at_rest_does_not_turn():
+    # a car cannot turn on the spot: with the turn speed, holding still steered keeps the
+    # heading (the check then sees the body where it stays); moving off, it turns as the speed grows
+    x0 = torch.tensor([[0.0, 0.0, 0.14, 0.0]], dtype=torch.float64)
+    yaw = torch.full((1, 25), -0.5, dtype=torch.float64)
+    u, states = constant_plan(x0, 25, 0.1, 0.0, yaw, turn_speed=2.8)
+    assert torch.all(states[0, :, 2] == 0.14) and torch.all(u[..., 1] == 0)
+    _, unicycle = constant_plan(x0, 25, 0.1, 0.0, yaw)
+    assert float(unicycle[0, -1, 2]) < 0.14 - 1.0  # what the check saw without it
+    u, states = constant_plan(x0, 25, 0.1, 2.0, yaw, turn_speed=2.8)
+    assert float(u[0, 0, 1]) == 0.0 and float(u[0, 5, 1]) == pytest.approx(-0.5 * 1.0 / 2.8)
+
+
 def test_escape_steers_out_of_a_half_finished_merge():
     # the ego halfway into the next lane (y = 2), heading 0.18 rad into it, between a follower
     # 5.5 m behind and a slower leader 7.5 m ahead (lane-change Monte Carlo seed 173): every

@@ -115,6 +115,7 @@ class _SceneData:
     beta: float
     risk_alpha: float
     about: str
+    turn_speed: float  # [m/s] the yaw authority's (torchprobe.dynamics); 0: none
 
     @property
     def horizon(self) -> int:
@@ -145,25 +146,34 @@ def _scene_data(scene: PreparedScene, index: int) -> _SceneData:
         beta=float(cfg.barrier.beta),
         risk_alpha=float(cfg.risk.alpha),
         about=cfg.risk.about,
+        turn_speed=float(cfg.turn_speed),
     )
 
 
 # --------------------------------------------------------------------------- casadi expressions
 
 
-def _step(ca, x, u, dt: float, clamp_speed: bool):
+def _applied_yaw(ca, x, u, turn_speed: float):
+    """The yaw rate applied from state x at the commanded u (torchprobe.dynamics.yaw_authority)."""
+    if turn_speed <= 0:
+        return u[1]
+    return u[1] * ca.fmin(ca.fmax(x[3], 0.0) / turn_speed, 1.0)
+
+
+def _step(ca, x, u, dt: float, clamp_speed: bool, turn_speed: float):
     """One Euler step of DESIGN.md item 1; x (4,), u (2,) casadi column vectors."""
     v_next = x[3] + dt * u[0]
     if clamp_speed:
         v_next = ca.fmax(v_next, 0.0)
-    return ca.vertcat(x[0] + dt * x[3] * ca.cos(x[2]), x[1] + dt * x[3] * ca.sin(x[2]), x[2] + dt * u[1], v_next)
+    return ca.vertcat(x[0] + dt * x[3] * ca.cos(x[2]), x[1] + dt * x[3] * ca.sin(x[2]),
+                      x[2] + dt * _applied_yaw(ca, x, u, turn_speed), v_next)
 
 
 def _rollout(ca, d: _SceneData, U, clamp_speed: bool) -> list:
     """States x_0..x_T (list of (4,) expressions) from controls U (T, 2)."""
     xs = [ca.DM(d.state0)]
     for t in range(d.horizon):
-        xs.append(_step(ca, xs[-1], U[t, :].T, d.dt, clamp_speed))
+        xs.append(_step(ca, xs[-1], U[t, :].T, d.dt, clamp_speed, d.turn_speed))
     return xs
 
 
@@ -179,7 +189,8 @@ def _objective_expr(ca, d: _SceneData, xs: Sequence, us: Sequence):
     """
     T = d.horizon
     X = ca.horzcat(*xs[1:]).T  # (T, 4) states at t = 1..T
-    U = ca.horzcat(*us).T  # (T, 2)
+    # (T, 2) the controls applied: the control cost is on the yaw rate the model turns at
+    U = ca.horzcat(*[ca.vertcat(u[0], _applied_yaw(ca, x, u, d.turn_speed)) for x, u in zip(xs[:-1], us)]).T
     J = 0
     if d.alpha1 != 0.0:
         E = X - ca.DM(d.reference[1:])
@@ -255,12 +266,14 @@ def no_probing_objective_numpy(scene: PreparedScene, index: int, controls_np: np
 # --------------------------------------------------------------------------- the NLP
 
 
-def _rollout_np(state0: np.ndarray, controls: np.ndarray, dt: float) -> np.ndarray:
+def _rollout_np(state0: np.ndarray, controls: np.ndarray, dt: float, turn_speed: float) -> np.ndarray:
     """(T+1, 4) states, torch's dynamics with the speed clamp."""
     xs = [np.asarray(state0, dtype=np.float64)]
     for a, w in controls:
         x, y, th, v = xs[-1]
-        xs.append(np.array([x + dt * v * np.cos(th), y + dt * v * np.sin(th), th + dt * w, max(v + dt * a, 0.0)]))
+        s = min(max(v, 0.0) / turn_speed, 1.0) if turn_speed > 0 else 1.0
+        xs.append(np.array([x + dt * v * np.cos(th), y + dt * v * np.sin(th), th + dt * w * s,
+                            max(v + dt * a, 0.0)]))
     return np.stack(xs)
 
 
@@ -314,7 +327,7 @@ def solve_no_probing_ipopt(scene: PreparedScene, index: int = 0, accel_bounds=(-
     if shooting == "multiple":
         blocks, us, xs, g = [], [], [ca.DM(d.state0)], []
         lbw, ubw, w0 = [], [], []
-        x_guess = _rollout_np(d.state0, u0, d.dt)
+        x_guess = _rollout_np(d.state0, u0, d.dt, d.turn_speed)
         for t in range(T):
             u = ca.SX.sym(f"u{t}", 2)
             x = ca.SX.sym(f"x{t + 1}", 4)
@@ -322,7 +335,7 @@ def solve_no_probing_ipopt(scene: PreparedScene, index: int = 0, accel_bounds=(-
             lbw += [a_lo, w_lo, -inf, -inf, -inf, 0.0]
             ubw += [a_hi, w_hi, inf, inf, inf, inf]
             w0 += list(u0[t]) + list(x_guess[t + 1])
-            g.append(x - _step(ca, xs[-1], u, d.dt, clamp_speed=False))
+            g.append(x - _step(ca, xs[-1], u, d.dt, False, d.turn_speed))
             us.append(u)
             xs.append(x)
         w = ca.vertcat(*blocks)
@@ -360,7 +373,7 @@ def solve_no_probing_ipopt(scene: PreparedScene, index: int = 0, accel_bounds=(-
     objective = float(_objective_function(ca, d, clamp_speed=True)(controls))
     return IpoptResult(
         controls=controls,
-        states=_rollout_np(d.state0, controls, d.dt),
+        states=_rollout_np(d.state0, controls, d.dt, d.turn_speed),
         objective=objective,
         solve_time_s=solve_time,
         build_time_s=build_time,

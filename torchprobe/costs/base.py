@@ -6,7 +6,7 @@ from typing import Callable
 
 import torch
 
-from ..dynamics import rollout
+from ..dynamics import applied_controls, rollout
 from ..registry import registrar
 from ..risk import mode_risk
 from ..scene import PreparedScene
@@ -19,7 +19,8 @@ class Evaluation:
     terms share (risk), computed at most once.
 
     Attributes:
-        controls: (B, T, 2); states: (B, T+1, 4); ego_pos: (B, T, 2).
+        controls: (B, T, 2) the controls applied (the commanded yaw rate times the
+            yaw authority, :mod:`torchprobe.dynamics`); states: (B, T+1, 4); ego_pos: (B, T, 2).
         aux: solver state a term may read (e.g. ``multipliers`` of the chance term).
         diagnostics: dict of per-term extras (e.g. ``info_per_agent`` (B, N)).
     """
@@ -27,8 +28,8 @@ class Evaluation:
     def __init__(self, scene: PreparedScene, controls: Tensor, aux: dict | None = None):
         self.scene = scene
         self.aux = aux or {}
-        self.controls = controls
-        self.states = rollout(scene.state0, controls, scene.cfg.dt)
+        self.states = rollout(scene.state0, controls, scene.cfg.dt, turn_speed=scene.cfg.turn_speed)
+        self.controls = applied_controls(controls, self.states, scene.cfg.turn_speed)
         self.ego_pos = self.states[:, 1:, :2]
         self.diagnostics: dict[str, Tensor] = {}
         self._risk: Tensor | None = None

@@ -52,6 +52,7 @@ struct Problem {
   FootConsts<scalar_t> foot;
   // constants
   scalar_t dt, a1, a2, a3, risk_alpha, L, beta, d_max, tau, lr, tol, w_foot;
+  scalar_t turn_speed;  // [m/s] the yaw authority's (dynamics.yaw_authority); 0: none
 };
 
 // Per-thread scratch for one row's evaluation.
@@ -63,7 +64,9 @@ struct Work {
   // lam, g: the chance term's multipliers and margins (N, K, T), the row's own; c_scratch its per-step work
   // ddx, ddy: the information term's distance derivatives (K, T each, x and y); plan_xy, ginfo
   // its positions and gradient (2, T)
-  std::vector<scalar_t> u, tz, x, trig, ref_trig, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, scratch, gk,
+  // u: the commanded controls (T, 2); yaw: the yaw rates applied (T), auth and dauth the
+  // yaw authority s(v_t) and its derivative in v_t (T each)
+  std::vector<scalar_t> u, yaw, auth, dauth, tz, x, trig, ref_trig, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, scratch, gk,
       gd, ddx, ddy, plan_xy, ginfo, lam, g, c_scratch;
   std::vector<char> clamp;
   // the latest evaluation's unweighted terms (utility, safety, information, footprint, chance),
@@ -72,7 +75,7 @@ struct Work {
   std::vector<scalar_t> info;
   int64_t ref_row = -1;
   Work(const Problem<scalar_t>& p)
-      : u(p.T * 2), tz(p.T * 2), x((p.T + 1) * 4), trig((p.T + 1) * 2), ref_trig(p.T * 2), G(p.T * 4), Gu(p.T * 2),
+      : u(p.T * 2), yaw(p.T), auth(p.T), dauth(p.T), tz(p.T * 2), x((p.T + 1) * 4), trig((p.T + 1) * 2), ref_trig(p.T * 2), G(p.T * 4), Gu(p.T * 2),
         gpos(p.T * 2), gfoot(p.T * 4), risk(p.N * p.K * p.T), riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M),
         qq(p.K * p.M), scratch(3 * p.M), gk(p.K), gd(p.K), ddx(p.K * p.T), ddy(p.K * p.T), plan_xy(2 * p.T),
         ginfo(2 * p.T),
@@ -214,8 +217,9 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
   for (int64_t i = 0; i < T * 2; ++i) w.tz[i] = torchprobe_native::fast_tanh(z[i]);
   for (int64_t t = 0; t < T; ++t)
     for (int j = 0; j < 2; ++j) w.u[t * 2 + j] = p.centre[j] + p.half[j] * w.tz[t * 2 + j];
-  // rollout (dynamics.py): explicit Euler, the speed held at >= 0 step by step; each
-  // heading's cos and sin once, for the rollout, its adjoint and the footprint term
+  // rollout (dynamics.py): explicit Euler, the speed held at >= 0 step by step, the yaw rate
+  // times the yaw authority; each heading's cos and sin once, for the rollout, its adjoint
+  // and the footprint term
   scalar_t* x = w.x.data();
   scalar_t* cs = w.trig.data();
   for (int j = 0; j < 4; ++j) x[j] = p.state0[row * 4 + j];
@@ -226,7 +230,17 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
     scalar_t* b = x + (t + 1) * 4;
     b[0] = a[0] + dt * a[3] * cs[t * 2];
     b[1] = a[1] + dt * a[3] * cs[t * 2 + 1];
-    b[2] = a[2] + dt * w.u[t * 2 + 1];
+    // s(v) = min(max(v, 0) / turn_speed, 1); its derivative where torch's two clamps pass it
+    scalar_t s_v = 1, ds_v = 0;
+    if (p.turn_speed > 0) {
+      const scalar_t r = std::max(a[3], scalar_t(0)) / p.turn_speed;
+      s_v = std::min(r, scalar_t(1));
+      ds_v = (a[3] >= 0 && r <= 1) ? scalar_t(1) / p.turn_speed : scalar_t(0);
+    }
+    w.auth[t] = s_v;
+    w.dauth[t] = ds_v;
+    w.yaw[t] = w.u[t * 2 + 1] * s_v;
+    b[2] = a[2] + dt * w.yaw[t];
     const scalar_t nv = a[3] + dt * w.u[t * 2];
     w.clamp[t] = nv < 0;
     b[3] = nv < 0 ? scalar_t(0) : nv;
@@ -263,7 +277,7 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       g[3] += p.a1 * 2 * p.q[3] * ev;
     }
     for (int64_t t = 0; t < T; ++t) {
-      const scalar_t a = w.u[t * 2], om = w.u[t * 2 + 1];
+      const scalar_t a = w.u[t * 2], om = w.yaw[t];  // the control cost is on the yaw rate applied
       acc += a * a * p.r[0] + om * om * p.r[1];
       w.Gu[t * 2] += p.a1 * 2 * p.r[0] * a;
       w.Gu[t * 2 + 1] += p.a1 * 2 * p.r[1] * om;
@@ -378,16 +392,17 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
     lth += w.G[t * 4 + 2];
     lv += w.G[t * 4 + 3];
     const scalar_t* a = x + t * 4;
-    const scalar_t ga = w.clamp[t] ? scalar_t(0) : dt * lv, gw = dt * lth;
+    // gw: dF/d (the yaw rate applied at t)
+    const scalar_t ga = w.clamp[t] ? scalar_t(0) : dt * lv, gw = dt * lth + w.Gu[t * 2 + 1];
     const scalar_t c = cs[t * 2], sn = cs[t * 2 + 1];
-    // dF/d state_t through state_{t+1} = step(state_t, u_t)
+    // dF/d state_t through state_{t+1} = step(state_t, u_t), the yaw authority's s(v_t) included
     const scalar_t nth = lth + lx * (-dt * a[3] * sn) + ly * (dt * a[3] * c);
-    const scalar_t nv = (w.clamp[t] ? scalar_t(0) : lv) + lx * dt * c + ly * dt * sn;
+    const scalar_t nv = (w.clamp[t] ? scalar_t(0) : lv) + lx * dt * c + ly * dt * sn + gw * w.u[t * 2 + 1] * w.dauth[t];
     lth = nth;
     lv = nv;
     const scalar_t tz0 = w.tz[t * 2], tz1 = w.tz[t * 2 + 1];
     gz[t * 2] = (ga + w.Gu[t * 2]) * p.half[0] * (scalar_t(1) - tz0 * tz0);
-    gz[t * 2 + 1] = (gw + w.Gu[t * 2 + 1]) * p.half[1] * (scalar_t(1) - tz1 * tz1);
+    gz[t * 2 + 1] = gw * w.auth[t] * p.half[1] * (scalar_t(1) - tz1 * tz1);
   }
   return f;
 }
@@ -533,7 +548,7 @@ Inputs prepare(const at::Tensor& state0, const at::Tensor& z0, const at::Tensor&
   TORCH_CHECK(prec.numel() == S * N * K * T * 4 && bures2.numel() == S * N * K * T && probs.numel() == S * N * K &&
                   mask.numel() == S * N,
               "adam_solve: prec (S, N, K, T, 2, 2), bures2 (S, N, K, T), probs (S, N, K), mask (S, N) expected");
-  TORCH_CHECK(consts.size() == 22 && ints.size() == 5, "adam_solve: expected 22 constants and 5 integers");
+  TORCH_CHECK(consts.size() == 23 && ints.size() == 5, "adam_solve: expected 23 constants and 5 integers");
   const auto dt = z0.scalar_type();
   auto c = [&](const at::Tensor& x) { return x.to(dt).contiguous(); };
   auto oc = [&](const c10::optional<at::Tensor>& x) {
@@ -614,7 +629,7 @@ Problem<scalar_t> problem(const Inputs& in) {
   p.c_every = in.chance.empty() ? 1 : static_cast<int64_t>(in.chance[3]);
   p.foot = FootConsts<scalar_t>(in.fc, in.first_free);
   // consts: dt, a1, a2, a3, risk alpha, L, beta, d_max, tau, lr, tol, footprint weight, the controls'
-  // centres (2) and half-widths (2), Q's diagonal (4), R's (2)
+  // centres (2) and half-widths (2), Q's diagonal (4), R's (2), the turn speed
   const std::vector<double>& cs = in.consts;
   p.dt = cs[0]; p.a1 = cs[1]; p.a2 = cs[2]; p.a3 = cs[3]; p.risk_alpha = cs[4]; p.L = cs[5]; p.beta = cs[6];
   p.d_max = cs[7]; p.tau = cs[8]; p.lr = cs[9]; p.tol = cs[10]; p.w_foot = p.middle ? cs[11] : 0.0;
@@ -624,6 +639,7 @@ Problem<scalar_t> problem(const Inputs& in) {
     p.r[j] = cs[20 + j];
   }
   for (int j = 0; j < 4; ++j) p.q[j] = cs[16 + j];
+  p.turn_speed = cs[22];
   return p;
 }
 

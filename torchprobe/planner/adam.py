@@ -17,6 +17,7 @@ import torch
 from ..config import PlannerConfig
 from ..costs.chance import ChanceTerm
 from ..costs.footprint import FootprintTerm
+from ..dynamics import applied_controls
 from ..native import resolve
 from ..objective import Objective
 from ..safety.layer import agent_bodies, check_bodies, guarded_modes
@@ -200,8 +201,9 @@ class Planner:
             cand_scores = score.view(B, C, G).amin(dim=2)
             pick = torch.arange(B, device=device) * (C * G) + chosen
 
-            controls = best_u[pick]
             states = final.states[pick]
+            # the vehicle is sent what the model applied: the yaw rate within the yaw authority
+            controls = applied_controls(best_u[pick], states, oc.turn_speed)
             total = final.total[pick]
             terms = {k: v[pick] for k, v in final.terms.items()}
             info = final.info_per_agent[pick]
@@ -265,7 +267,8 @@ class Planner:
         p = scene.prediction
         esc = escape_plan(scene.state0[idx], GaussianMixture(p.means[idx], p.covs[idx], p.probs[idx], p.mask[idx]),
                           cfg.safety, fallback_accels(decel, brake, cfg.accel_bounds[1]), brake, scene.cfg.dt,
-                          road_heading=scene.reference[idx, 0, 2], yaw_bounds=cfg.yaw_rate_bounds)
+                          road_heading=scene.reference[idx, 0, 2], yaw_bounds=cfg.yaw_rate_bounds,
+                          turn_speed=scene.cfg.turn_speed)
         controls, states, ok, margin = controls.clone(), states.clone(), ok.clone(), margin.clone()
         controls[idx], states[idx], ok[idx], margin[idx] = esc.controls, esc.states, esc.ok, esc.margin
         return controls, states, unsafe, ok, margin
@@ -310,7 +313,7 @@ class Planner:
         from ..dynamics import rollout
 
         p = rows.prediction
-        states = rollout(rows.state0, u, rows.cfg.dt)[:, 1:]
+        states = rollout(rows.state0, u, rows.cfg.dt, turn_speed=rows.cfg.turn_speed)[:, 1:]
         c = self.cfg.chance
         return chance_margins(states[..., :2], p.means, p.covs, p.probs, rows.mask, c.epsilon, c.r_safe,
                               ego_heading=states[..., 2], circles=c.circles, length=c.length,

@@ -8,7 +8,7 @@ from typing import Optional
 import torch
 
 from ..config import SafetyConfig
-from ..dynamics import rollout
+from ..dynamics import applied_controls, rollout
 from ..safety.layer import agent_bodies, check_plans
 from ..tracking import wrap_angle
 from ..types import GaussianMixture
@@ -17,11 +17,12 @@ Tensor = torch.Tensor
 
 
 def constant_plan(state0: Tensor, horizon: int, dt: float, accel: float,
-                  yaw: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
-    """Straight ahead (no yaw, or the yaw rates ``yaw (B, T)``) at a constant acceleration
+                  yaw: Optional[Tensor] = None, turn_speed: float = 0.0) -> tuple[Tensor, Tensor]:
+    """Straight ahead (no yaw, or the commanded yaw rates ``yaw (B, T)``, applied with the
+    yaw authority of ``turn_speed``, :mod:`torchprobe.dynamics`) at a constant acceleration
     ``accel`` [m/s²], braking stopping at standstill.
 
-    state0: (B, 4) -> controls (B, T, 2), states (B, T+1, 4). A non-finite
+    state0: (B, 4) -> controls (B, T, 2) applied, states (B, T+1, 4). A non-finite
     start state is replaced by zeros so the plan itself is always finite.
     """
     s0 = torch.where(torch.isfinite(state0), state0, torch.zeros_like(state0))
@@ -29,7 +30,8 @@ def constant_plan(state0: Tensor, horizon: int, dt: float, accel: float,
     controls[..., 0] = accel
     if yaw is not None:
         controls[..., 1] = torch.nan_to_num(yaw)
-    return controls, rollout(s0, controls, dt)
+    states = rollout(s0, controls, dt, turn_speed=turn_speed)
+    return applied_controls(controls, states, turn_speed), states
 
 
 def braking_plan(state0: Tensor, horizon: int, dt: float, decel: float) -> tuple[Tensor, Tensor]:
@@ -81,7 +83,7 @@ def steered_yaw(heading: Tensor, target: Tensor, horizon: int, dt: float, yaw_bo
 
 def escape_plan(state0: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, accels: tuple[float, ...],
                 brake: float, dt: float, road_heading: Optional[Tensor] = None,
-                yaw_bounds: tuple[float, float] = (-0.5, 0.5)) -> Escape:
+                yaw_bounds: tuple[float, float] = (-0.5, 0.5), turn_speed: float = 0.0) -> Escape:
     """Straight ahead at one of ``accels`` (:func:`fallback_accels`), per scene by the final
     check (:func:`check_plans`): the first that passes it; else the first that keeps the
     ego's body out of every guarded mode along the horizon and fails only the terminal
@@ -96,6 +98,7 @@ def escape_plan(state0: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
     steered, after every straight one: turning to the road's heading, then retreating
     :data:`RETREAT_HEADING` beyond it. Straight ahead from halfway into a merge keeps
     driving into the lane, between a follower and a leader (lane-change Monte Carlo).
+    The steered escapes turn with the yaw authority of ``turn_speed`` [m/s]: none at a standstill.
     """
     T = prediction.means.shape[-2]
     B = state0.shape[0]
@@ -110,7 +113,7 @@ def escape_plan(state0: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
     us, xs, res = [], [], []
     for yaw in yaws:
         for a in accels:
-            u, x = constant_plan(state0, T, dt, a, yaw)
+            u, x = constant_plan(state0, T, dt, a, yaw, turn_speed)
             us.append(u)
             xs.append(x)
             res.append(check_plans(x, prediction, cfg, brake, dt, bodies))

@@ -103,7 +103,7 @@ def _arguments(cfg: PlannerConfig, scene: PreparedScene, state0: Tensor, referen
     consts = [oc.dt, oc.alpha1, oc.alpha2, oc.alpha3 if info else 0.0, oc.risk.alpha, oc.barrier.L, oc.barrier.beta,
               oc.behaviour.distance_cap, oc.info.tau, cfg.lr, cfg.tol,
               cfg.safety.weight if cfg.safety.enabled else 0.0,
-              *centre.tolist(), *half.tolist(), *scene.q.tolist(), *scene.r.tolist()]
+              *centre.tolist(), *half.tolist(), *scene.q.tolist(), *scene.r.tolist(), oc.turn_speed]
     ints = [cfg.iterations, cfg.patience, int(oc.utility.frame == "reference"), int(oc.risk.about == "reference"),
             int(oc.info.tau_scale == "per_mode")]
     args = [state0, z0, u0, reference, per, p.means, scene.prec, scene.bures2, p.probs, scene.mask,
