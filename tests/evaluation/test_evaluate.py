@@ -328,7 +328,7 @@ KILL_ARGS = ["--set", "episodes=4", "--set", "planners=[no_probing,probing]", "-
 TOTAL = 8
 
 
-def _wait_for_lines(path, alive, n=1, timeout=90.0):
+def _wait_for_lines(path, alive, n=1, timeout=300.0):  # 90 s ran out on a 2-core box under 4x load
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if path.exists() and path.read_bytes().count(b"\n") >= n:
