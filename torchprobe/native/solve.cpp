@@ -66,8 +66,8 @@ struct Work {
   // its positions and gradient (2, T)
   // u: the commanded controls (T, 2); yaw: the yaw rates applied (T), auth and dauth the
   // yaw authority s(v_t) and its derivative in v_t (T each)
-  std::vector<scalar_t> u, yaw, auth, dauth, tz, x, trig, ref_trig, G, Gu, gpos, gfoot, risk, riskpos, dist, kl, pi, qq, scratch, gk,
-      gd, ddx, ddy, plan_xy, ginfo, lam, g, c_scratch;
+  std::vector<scalar_t> u, yaw, auth, dauth, tz, x, trig, ref_trig, G, Gu, gpos, gfoot, risk, riskpos, dist, kl,
+      pi, qq, scratch, gk, gd, ddx, ddy, plan_xy, ginfo, lam, g, c_scratch;
   std::vector<char> clamp;
   // the latest evaluation's unweighted terms (utility, safety, information, footprint, chance),
   // largest chance-constraint violation and Info^i per agent (N): what the planner reports
@@ -75,10 +75,10 @@ struct Work {
   std::vector<scalar_t> info;
   int64_t ref_row = -1;
   Work(const Problem<scalar_t>& p)
-      : u(p.T * 2), yaw(p.T), auth(p.T), dauth(p.T), tz(p.T * 2), x((p.T + 1) * 4), trig((p.T + 1) * 2), ref_trig(p.T * 2), G(p.T * 4), Gu(p.T * 2),
-        gpos(p.T * 2), gfoot(p.T * 4), risk(p.N * p.K * p.T), riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M),
-        qq(p.K * p.M), scratch(3 * p.M), gk(p.K), gd(p.K), ddx(p.K * p.T), ddy(p.K * p.T), plan_xy(2 * p.T),
-        ginfo(2 * p.T),
+      : u(p.T * 2), yaw(p.T), auth(p.T), dauth(p.T), tz(p.T * 2), x((p.T + 1) * 4), trig((p.T + 1) * 2),
+        ref_trig(p.T * 2), G(p.T * 4), Gu(p.T * 2), gpos(p.T * 2), gfoot(p.T * 4), risk(p.N * p.K * p.T),
+        riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M), qq(p.K * p.M), scratch(3 * p.M), gk(p.K), gd(p.K),
+        ddx(p.K * p.T), ddy(p.K * p.T), plan_xy(2 * p.T), ginfo(2 * p.T),
         lam(p.c_centres ? p.N * p.K * p.T : 0), g(p.c_centres ? p.N * p.K * p.T : 0),
         c_scratch(p.c_centres ? (2 * p.c_circles + 5) * p.T : 0), clamp(p.T),
         terms{0, 0, 0, 0, 0}, violation(0), info(p.N) {}
@@ -397,7 +397,8 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
     const scalar_t c = cs[t * 2], sn = cs[t * 2 + 1];
     // dF/d state_t through state_{t+1} = step(state_t, u_t), the yaw authority's s(v_t) included
     const scalar_t nth = lth + lx * (-dt * a[3] * sn) + ly * (dt * a[3] * c);
-    const scalar_t nv = (w.clamp[t] ? scalar_t(0) : lv) + lx * dt * c + ly * dt * sn + gw * w.u[t * 2 + 1] * w.dauth[t];
+    const scalar_t nv =
+        (w.clamp[t] ? scalar_t(0) : lv) + lx * dt * c + ly * dt * sn + gw * w.u[t * 2 + 1] * w.dauth[t];
     lth = nth;
     lv = nv;
     const scalar_t tz0 = w.tz[t * 2], tz1 = w.tz[t * 2 + 1];
