@@ -536,8 +536,9 @@ class PlannerConfig(CheckedConfig):
     accel_bounds: tuple[float, float] = (-5.0, 3.0)  # [m/s²]
     yaw_rate_bounds: tuple[float, float] = (-0.5, 0.5)  # [rad/s]
     # initial guesses solved side by side (planner/guesses.py). "reference" in place of "coast"
-    # halves the objective gap to IPOPT from a cold start, but in closed loop it merged less
-    # and once into a follower (lane-change Monte Carlo, docs/performance.md): not the default
+    # halves the objective gap to IPOPT from a cold start, but with a car in the next lane it
+    # brakes harder under the safety layer than without (tests/safety/test_traffic.py), and
+    # the intersection has not run it (docs/performance.md): not the default
     guesses: tuple[str, ...] = ("warm", "coast", "brake", "accelerate")
     fallback_decel: float = 3.0  # [m/s²] braking of the safe fallback plan
     compile: bool = False  # torch.compile the Adam step (eager stays the reference)

@@ -107,7 +107,7 @@ def rollout_loop(state0: Tensor, controls: Tensor, dt: float = 0.1, clamp_speed:
         x, y, th, v = s.unbind(-1)
         a, w = controls[..., t, :].unbind(-1)
         if turn_speed > 0:
-            w = w * torch.minimum(torch.clamp(v, min=0.0) / turn_speed, torch.ones_like(v))
+            w = w * yaw_authority(v, turn_speed)
         v_next = v + dt * a
         if clamp_speed:
             v_next = v_next.clamp(min=0.0)

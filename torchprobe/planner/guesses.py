@@ -26,7 +26,8 @@ def reference_controls(reference: Tensor, dt: float, accel_bounds: tuple[float, 
     """The controls that drive the unicycle along a reference's own speeds and headings.
 
     a_t = (v_{t+1} - v_t) / dt and ω_t = wrap(θ_{t+1} - θ_t) / dt, kept 2 % inside the
-    bounds. Exact for a reference rolled out from controls inside them.
+    bounds. Exact for a reference rolled out from controls inside them; below the turn
+    speed the planner's model turns at less than ω_t (:mod:`torchprobe.dynamics`).
     reference: (..., T+1, 4) [x, y, heading, speed] -> (..., T, 2) [acceleration, yaw rate]
     """
     step = (reference[..., 1:, :] - reference[..., :-1, :])[..., [3, 2]]  # (..., T, 2): dv, dθ (a copy)
