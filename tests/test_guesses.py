@@ -59,7 +59,8 @@ def test_guesses_per_candidate():
     zeros = torch.zeros(T, 2, dtype=torch.float64)
     for b in range(B):
         for c in range(C):
-            assert torch.equal(u0[b, c, 1], reference_controls(refs[b, c], 0.1, *BOUNDS))
+            # not bit-equal: the batched call's vectorised atan2/tanh may round the last bit differently
+            torch.testing.assert_close(u0[b, c, 1], reference_controls(refs[b, c], 0.1, *BOUNDS), rtol=0, atol=1e-12)
             assert torch.equal(u0[b, c, 0], zeros) and torch.equal(u0[b, c, 2], zeros)  # warm without a start: coast
             assert torch.all(u0[b, c, 3, :, 0] == -3.0)
     warm = torch.full((B, T, 2), 0.25, dtype=torch.float64)
