@@ -228,19 +228,28 @@ def test_fast_tanh_within_ulps_of_the_library(dtype, ulps):
     assert math.isnan(th[0]) and th[1] == 1 and th[2] == -1 and th[3] == 0 and th[4] == 1 and th[5] == -1
 
 
-def test_a_stale_build_lock_is_removed_and_a_fresh_one_kept(tmp_path, monkeypatch):
-    # a build killed midway leaves torch's lock, on which every later build would wait forever
-    import time
+def test_a_build_lock_dies_with_its_holder_and_a_left_torch_lock_is_removed(tmp_path, monkeypatch):
+    # torch's lock, left by a process killed while loading, made every later load wait forever
+    import signal
 
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
     from torch.utils import cpp_extension
 
-    lock = os.path.join(cpp_extension._get_build_directory("tp_lock_test", verbose=False), "lock")
-    assert not native.clear_stale_lock("tp_lock_test")  # no lock at all
-    open(lock, "w").close()
-    assert not native.clear_stale_lock("tp_lock_test") and os.path.exists(lock)  # a build running now
-    old = time.time() - 2 * native.STALE_LOCK_S
-    os.utime(lock, (old, old))
-    with pytest.warns(RuntimeWarning, match="build lock"):
-        assert native.clear_stale_lock("tp_lock_test")
-    assert not os.path.exists(lock)
+    folder = cpp_extension._get_build_directory("tp_lock_test", verbose=False)
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; from torchprobe import native\n"
+        "with native.build_lock('tp_lock_test'):\n"
+        "    open(sys.argv[1], 'w').close(); print('held', flush=True); time.sleep(600)"),
+        os.path.join(folder, "lock")], stdout=subprocess.PIPE, text=True, env=dict(os.environ))
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(native.NativeBuildError, match="another process's build of tp_lock_test"):
+            with native.build_lock("tp_lock_test", wait_s=0.3):
+                pass
+        assert os.path.exists(os.path.join(folder, "lock"))  # the live holder's lock is left alone
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.communicate(timeout=30)
+    with pytest.warns(RuntimeWarning, match="killed during its build"):
+        with native.build_lock("tp_lock_test", wait_s=5.0):
+            assert not os.path.exists(os.path.join(folder, "lock"))

@@ -2,8 +2,9 @@
 
 ``load()`` compiles the C++ sources here once per machine and torch version into
 torch's extension cache (``TORCH_EXTENSIONS_DIR``, default
-``~/.cache/torch_extensions``; the build holds a lock there, so processes that
-start together build it once and the others wait, then load it) and returns the
+``~/.cache/torch_extensions``; a build holds a lock there, so processes that
+start together build it once and the others wait, then load it; see
+:func:`build_lock`) and returns the
 module, or None where it cannot be built (no C++ compiler, no ninja): the torch
 kernels in :mod:`torchprobe.fused` then run instead, with one warning saying why.
 They stay the reference the native ones are tested against (tests/test_native.py).
@@ -21,7 +22,7 @@ import threading
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Iterator, Optional
 
 _SOURCES = tuple(Path(__file__).with_name(f)
                  for f in ("footprint.cpp", "objective.cpp", "check.cpp", "solve.cpp", "bodies.cpp", "inputs.cpp",
@@ -30,8 +31,9 @@ _SOURCES = tuple(Path(__file__).with_name(f)
 #: cache (which hashes the sources and flags only) rebuilds when a header changes
 _HEADERS = tuple(Path(__file__).with_name(f) for f in ("rows.h",))
 _lock = threading.Lock()
-#: [s] a build lock older than this was left by a build that was killed (one takes about a minute)
-STALE_LOCK_S = 600.0
+#: [s] the longest a process waits for another's build (one takes about a minute) before
+#: giving up on the native kernels
+BUILD_WAIT_S = 900.0
 _module: Any = None
 _error: Optional[str] = None
 
@@ -61,39 +63,61 @@ def load() -> Any:
                 digest = hashlib.sha1(b"".join(p.read_bytes() for p in _HEADERS)).hexdigest()[:16]
                 suffix, isa = isa_flags()
                 omp = openmp_flags()
-                clear_stale_lock(f"torchprobe_native{suffix}")
-                cpp_extension.load(name=f"torchprobe_native{suffix}", sources=[str(p) for p in _SOURCES],
-                                   extra_cflags=["-O3", *omp, "-fno-trapping-math", "-fno-math-errno",
-                                                 *isa, f"-DTORCHPROBE_HEADERS={digest}"],
-                                   extra_ldflags=[f for f in omp if f == "-fopenmp"],
-                                   is_python_module=False, verbose=bool(os.environ.get("TORCHPROBE_NATIVE_VERBOSE")))
+                name = f"torchprobe_native{suffix}"
+                with build_lock(name):
+                    cpp_extension.load(name=name, sources=[str(p) for p in _SOURCES],
+                                       extra_cflags=["-O3", *omp, "-fno-trapping-math", "-fno-math-errno",
+                                                     *isa, f"-DTORCHPROBE_HEADERS={digest}"],
+                                       extra_ldflags=[f for f in omp if f == "-fopenmp"], is_python_module=False,
+                                       verbose=bool(os.environ.get("TORCHPROBE_NATIVE_VERBOSE")))
                 _module = torch.ops.torchprobe
             except Exception as e:  # no compiler, no ninja, a failed build: the torch path runs
                 _error = f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
     return _module
 
 
-def clear_stale_lock(name: str, max_age_s: float = STALE_LOCK_S) -> bool:
-    """Remove the build lock of extension ``name`` if it is older than ``max_age_s``.
+@contextlib.contextmanager
+def build_lock(name: str, wait_s: float = BUILD_WAIT_S) -> Iterator[None]:
+    """Hold extension ``name``'s build lock: an ``flock`` on a file in its build
+    directory, which the kernel releases when the holder dies.
 
-    torch's build holds ``<build dir>/lock`` while it runs, and every other process
-    waits for it to go, with no timeout: a build killed midway (Ctrl-C, a killed
-    worker) would make every later process wait forever. Returns whether a lock was
-    removed (with a warning naming it)."""
+    torch's own lock is a file that every ``cpp_extension.load`` creates, even when
+    nothing needs rebuilding, and that other processes wait on with no timeout: a
+    process killed while holding it (a killed evaluation worker, found in CI) made every
+    later process wait forever. Every load here holds this lock around torch's, so a
+    torch lock found while holding it was left by a killed process and is removed (with
+    a warning). Waits at most ``wait_s`` for another process's build, then raises
+    :class:`NativeBuildError` (``load`` then reports the kernels unavailable)."""
     from torch.utils import cpp_extension
 
     try:
-        lock = os.path.join(cpp_extension._get_build_directory(name, verbose=False), "lock")
-        age = time.time() - os.path.getmtime(lock)
-    except (OSError, AttributeError):  # no lock (the usual case), or a torch without the helper
-        return False
-    if age <= max_age_s:
-        return False
-    warnings.warn(f"torchprobe: removing the native build lock {lock}, {age:.0f} s old: a build that was killed "
-                  "left it (a build takes about a minute)", RuntimeWarning, stacklevel=3)
-    with contextlib.suppress(FileNotFoundError):
-        os.remove(lock)
-    return True
+        import fcntl
+    except ImportError:  # not POSIX: torch's lock alone
+        yield
+        return
+    folder = cpp_extension._get_build_directory(name, verbose=False)
+    path = os.path.join(folder, "torchprobe.flock")
+    fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
+    try:
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise NativeBuildError(f"waited {wait_s:.0f} s for another process's build of {name} "
+                                           f"(it holds {path})") from None
+                time.sleep(0.05)
+        stale = os.path.join(folder, "lock")
+        if os.path.exists(stale):
+            warnings.warn(f"torchprobe: removing the native build lock {stale}, left by a process killed "
+                          "during its build", RuntimeWarning, stacklevel=3)
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(stale)
+        yield
+    finally:
+        os.close(fd)  # releases the flock
 
 
 def isa_flags() -> tuple[str, list[str]]:
