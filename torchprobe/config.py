@@ -535,11 +535,10 @@ class PlannerConfig(CheckedConfig):
     patience: int = 3  # ... for this many consecutive iterations
     accel_bounds: tuple[float, float] = (-5.0, 3.0)  # [m/s²]
     yaw_rate_bounds: tuple[float, float] = (-0.5, 0.5)  # [rad/s]
-    # initial guesses solved side by side (planner/guesses.py). "reference" in place of "coast"
-    # halves the objective gap to IPOPT from a cold start, but with a car in the next lane it
-    # brakes harder under the safety layer than without (tests/safety/test_traffic.py), and
-    # the intersection has not run it (docs/performance.md): not the default
-    guesses: tuple[str, ...] = ("warm", "coast", "brake", "accelerate")
+    # initial guesses solved side by side (planner/guesses.py). "reference" halves the
+    # objective gap to IPOPT from a cold start; "coast" stays beside it, as without it the
+    # safety layer brakes harder beside a car in the next lane (docs/performance.md)
+    guesses: tuple[str, ...] = ("warm", "coast", "reference", "brake")
     fallback_decel: float = 3.0  # [m/s²] braking of the safe fallback plan
     compile: bool = False  # torch.compile the Adam step (eager stays the reference)
     # torchprobe.native's C++ kernels, and for probing / no_probing the whole Adam solve in one
