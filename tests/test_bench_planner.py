@@ -121,14 +121,14 @@ def test_unknown_ipopt_guess_is_rejected_before_any_row():
 
 def test_ipopt_comparison_starts_adam_from_the_guesses_given():
     pytest.importorskip("casadi")
-    out = planner_bench.compare_ipopt(2, budgets=[3], betas=[1.0], guesses=["accelerate", "brake"])
-    assert out["guesses"] == ["accelerate", "brake"]
+    out = planner_bench.compare_ipopt(2, budgets=[3], betas=[1.0], guesses=["reference", "coast"])
+    assert out["guesses"] == ["reference", "coast"]
     default = planner_bench.compare_ipopt(2, budgets=[3], betas=[1.0])
     assert default["guesses"] == list(PlannerConfig().guesses)
     # another start, other plans: the gaps differ (3 iterations leave them far from IPOPT's optimum)
     assert out["by_beta"][0]["budgets"][0]["gaps"] != default["by_beta"][0]["budgets"][0]["gaps"]
     # the gap target names a start other than the default planner's
-    assert "guesses accelerate,brake" in planner_bench._gap_target(out)
+    assert "guesses reference,coast" in planner_bench._gap_target(out)
     assert "guesses" not in planner_bench._gap_target(default)
 
 

@@ -536,9 +536,9 @@ class PlannerConfig(CheckedConfig):
     accel_bounds: tuple[float, float] = (-5.0, 3.0)  # [m/s²]
     yaw_rate_bounds: tuple[float, float] = (-0.5, 0.5)  # [rad/s]
     # initial guesses solved side by side (planner/guesses.py). "reference" halves the
-    # objective gap to IPOPT from a cold start; "coast" stays beside it, as without it the
-    # safety layer brakes harder beside a car in the next lane (docs/performance.md)
-    guesses: tuple[str, ...] = ("warm", "coast", "reference", "brake")
+    # objective gap to IPOPT from a cold start, but with it the intersection's Monte Carlo
+    # collided once (a turning car taken for a follower; docs/performance.md): not the default
+    guesses: tuple[str, ...] = ("warm", "coast", "brake", "accelerate")
     fallback_decel: float = 3.0  # [m/s²] braking of the safe fallback plan
     compile: bool = False  # torch.compile the Adam step (eager stays the reference)
     # torchprobe.native's C++ kernels, and for probing / no_probing the whole Adam solve in one

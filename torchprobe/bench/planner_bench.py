@@ -1012,7 +1012,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "issue 17's B = 1024 target uses warm,coast)")
     p.add_argument("--ipopt-guesses", type=_str_list,
                    help="comma-separated initial guesses of Adam in the IPOPT comparison (default: the planner's; "
-                        "warm,coast,brake,accelerate leaves out the reference's own controls)")
+                        "reference,coast,brake,accelerate starts from each reference's own controls)")
     p.add_argument("--out", help="write the results as JSON to this path")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
