@@ -156,6 +156,32 @@ def test_native_check_equals_the_torch_check(seed):
     assert seen == {("footprint", True), ("footprint", False), ("terminal", True), ("terminal", False)}
 
 
+@pytest.mark.parametrize("per", [1, 3])
+def test_a_check_of_several_plans_per_scene_equals_the_check_of_each_row(per):
+    # the solve's rows read the scene-level bodies (per rows to a scene), natively and in torch
+    from torchprobe.config import SafetyConfig
+    from torchprobe.safety.layer import agent_bodies, check_bodies, guarded_modes
+
+    assert native.resolve("native")
+    cfg = SafetyConfig(circles=2, check_margin=0.3)
+    s = random_scene(6, num_agents=3, num_modes=3, horizon=25, dtype=torch.float64, seed=11)
+    p = s.prediction
+    states = torch.cat([_plans_near_agents(p.means, seed) for seed in range(per)], 0)  # (per B, T+1, 4) ...
+    B = p.means.shape[0]
+    states = states.view(per, B, *states.shape[1:]).transpose(0, 1).reshape(B * per, *states.shape[1:])  # scene-major
+    bodies = agent_bodies(p.means, cfg, 0.1)
+    guarded = guarded_modes(p.probs, p.mask, cfg.prob_floor)
+    scene_of = torch.arange(B * per) // per
+    want = check_bodies(states, bodies.rows(scene_of), guarded[scene_of], cfg, 5.0, 0.1)
+    for use_native in (True, False):
+        got = check_bodies(states, bodies, guarded, cfg, 5.0, 0.1, native=use_native, per=per)
+        assert torch.equal(got.footprint_ok, want.footprint_ok) and torch.equal(got.terminal_ok, want.terminal_ok)
+        assert torch.allclose(got.min_margin, want.min_margin, rtol=0, atol=1e-9)
+    assert not want.footprint_ok.all() and want.footprint_ok.any()  # both outcomes among the rows
+    with pytest.raises(RuntimeError, match="not 4 per scene"):
+        check_bodies(states, bodies, guarded, cfg, 5.0, 0.1, native=True, per=4)
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_native_bodies_equal_the_torch_bodies(dtype):
     from torchprobe.config import SafetyConfig

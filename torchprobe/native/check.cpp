@@ -2,7 +2,8 @@
 // which stays the reference: tests/test_native.py) in one pass per plan: exact oriented
 // boxes (separating axes) against every guarded mode at every step, a covering disc for
 // an agent of unknown heading, a follower past its response time excepted; the RSS
-// distance at the given steps; the smallest cover-to-cover margin along the plan.
+// distance at the given steps; the smallest cover-to-cover margin along the plan. The
+// bodies are per scene, `per` consecutive plans to a scene (the solve's rows).
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -56,22 +57,23 @@ template <typename scalar_t>
 void check_rows(const scalar_t* ego, const scalar_t* middle, const scalar_t* tangent, const scalar_t* heading,
                 const bool* known, const scalar_t* extra, const bool* guarded, const scalar_t* at,
                 const scalar_t* velocity, const scalar_t* offsets, const std::vector<int64_t>& steps, int64_t P,
-                int64_t N, int64_t K, int64_t T, int64_t C, const std::vector<double>& k, int64_t first_free,
-                bool* footprint_ok, bool* terminal_ok, scalar_t* min_margin) {
+                int64_t per, int64_t N, int64_t K, int64_t T, int64_t C, const std::vector<double>& k,
+                int64_t first_free, bool* footprint_ok, bool* terminal_ok, scalar_t* min_margin) {
   const scalar_t length = k[0], width = k[1], m = k[2], body_r = k[3], two_r = k[4], lat_lim = k[5],
                  brake = k[6], lead_brake = k[7], dt = k[8], follower_cos = k[9];
   const scalar_t hl = scalar_t(0.5) * (length + 2 * m), hw = scalar_t(0.5) * (width + 2 * m);
-  const int64_t NKT = N * K * T, plane = P * NKT, S = static_cast<int64_t>(steps.size());
+  const int64_t NKT = N * K * T, plane = (P / per) * NKT, S = static_cast<int64_t>(steps.size());
   const scalar_t inf = std::numeric_limits<scalar_t>::infinity();
   at::parallel_for(0, P, 1, [&](int64_t p0, int64_t p1) {
     for (int64_t p = p0; p < p1; ++p) {
       bool fp_ok = true, term_ok = true;
       scalar_t gap_min = inf;
       const scalar_t* ep = ego + p * T * 4;
+      const int64_t b = p / per;  // the plan's scene
       for (int64_t nk = 0; nk < N * K; ++nk) {
-        if (!guarded[p * N * K + nk]) continue;
+        if (!guarded[b * N * K + nk]) continue;
         for (int64_t t = 0; t < T; ++t) {
-          const int64_t e = p * NKT + nk * T + t;
+          const int64_t e = b * NKT + nk * T + t;
           const scalar_t x = ep[t * 4], y = ep[t * 4 + 1], th = ep[t * 4 + 2];
           const scalar_t c = std::cos(th), s = std::sin(th);
           const scalar_t mx = middle[e], my = middle[plane + e];
@@ -109,7 +111,7 @@ void check_rows(const scalar_t* ego, const scalar_t* middle, const scalar_t* tan
           const int64_t t = ((steps[si] % T) + T) % T;
           const scalar_t x = ep[t * 4], y = ep[t * 4 + 1], th = ep[t * 4 + 2];
           const scalar_t c = std::cos(th), s = std::sin(th);
-          const int64_t q = ((p * N * K + nk) * S + si) * 2;
+          const int64_t q = ((b * N * K + nk) * S + si) * 2;
           const scalar_t ddx = at[q] - x, ddy = at[q + 1] - y;
           const scalar_t lon = c * ddx + s * ddy, lat = -s * ddx + c * ddy;
           if (!(lon > 0 && std::abs(lat) < lat_lim)) continue;
@@ -130,20 +132,25 @@ std::vector<at::Tensor> check_plans(const at::Tensor& ego, const at::Tensor& mid
                                     const at::Tensor& heading, const at::Tensor& known, const at::Tensor& extra,
                                     const at::Tensor& guarded, const at::Tensor& at, const at::Tensor& velocity,
                                     const at::Tensor& offsets, at::IntArrayRef steps_ref,
-                                    at::ArrayRef<double> consts_ref, int64_t first_free) {
+                                    at::ArrayRef<double> consts_ref, int64_t first_free, int64_t per) {
   const std::vector<int64_t> steps(steps_ref.begin(), steps_ref.end());
   const std::vector<double> consts(consts_ref.begin(), consts_ref.end());
   TORCH_CHECK(consts.size() == 10, "check_plans: expected 10 constants, got ", consts.size());
   TORCH_CHECK(ego.dim() == 3 && ego.size(2) == 4, "check_plans: ego must be (P, T, 4), got ", ego.sizes());
   TORCH_CHECK(heading.dim() == 4, "check_plans: heading must be (P, N, K, T), got ", heading.sizes());
   const int64_t P = ego.size(0), T = ego.size(1), N = heading.size(1), K = heading.size(2), C = offsets.size(0);
-  TORCH_CHECK(heading.size(0) == P && heading.size(3) == T && middle.dim() == 5 && middle.size(0) == 2 &&
-                  middle.numel() == 2 * P * N * K * T && tangent.sizes() == middle.sizes(),
-              "check_plans: middle and tangent (2, P, N, K, T) and heading (P, N, K, T) expected");
+  const int64_t B = heading.size(0);
+  TORCH_CHECK(per >= 1 && B * per == P, "check_plans: ", P, " plans are not ", per, " per scene of ", B);
+  TORCH_CHECK(heading.size(3) == T && middle.dim() == 5 && middle.size(0) == 2 &&
+                  middle.numel() == 2 * B * N * K * T && tangent.sizes() == middle.sizes() &&
+                  known.sizes() == heading.sizes() && extra.sizes() == heading.sizes() &&
+                  guarded.numel() == B * N * K,
+              "check_plans: middle and tangent (2, B, N, K, T), heading, known, extra (B, N, K, T) and "
+              "guarded (B, N, K) expected");
   const int64_t S = static_cast<int64_t>(steps.size());
   if (S) {
-    TORCH_CHECK(at.dim() == 5 && at.size(3) >= S && velocity.sizes() == at.sizes(),
-                "check_plans: at and velocity must be (P, N, K, S, 2), got ", at.sizes());
+    TORCH_CHECK(at.dim() == 5 && at.size(0) == B && at.size(3) >= S && velocity.sizes() == at.sizes(),
+                "check_plans: at and velocity must be (B, N, K, S, 2), got ", at.sizes());
   }
   const auto dt = ego.scalar_type();
   auto c = [&](const at::Tensor& x) { return x.to(dt).contiguous(); };
@@ -157,7 +164,7 @@ std::vector<at::Tensor> check_plans(const at::Tensor& ego, const at::Tensor& mid
     check_rows<scalar_t>(e.data_ptr<scalar_t>(), mi.data_ptr<scalar_t>(), tg.data_ptr<scalar_t>(),
                          hd.data_ptr<scalar_t>(), kn.data_ptr<bool>(), ex.data_ptr<scalar_t>(), gd.data_ptr<bool>(),
                          S ? a.data_ptr<scalar_t>() : nullptr, S ? v.data_ptr<scalar_t>() : nullptr,
-                         o.data_ptr<scalar_t>(), steps, P, N, K, T, C, consts, first_free, fp.data_ptr<bool>(),
+                         o.data_ptr<scalar_t>(), steps, P, per, N, K, T, C, consts, first_free, fp.data_ptr<bool>(),
                          tm.data_ptr<bool>(), mm.data_ptr<scalar_t>());
   });
   return {fp, tm, mm};
@@ -168,7 +175,7 @@ std::vector<at::Tensor> check_plans(const at::Tensor& ego, const at::Tensor& mid
 TORCH_LIBRARY_FRAGMENT(torchprobe, m) {
   m.def("check_plans(Tensor ego, Tensor middle, Tensor tangent, Tensor heading, Tensor known, Tensor extra, "
         "Tensor guarded, Tensor at, Tensor velocity, Tensor offsets, int[] steps, float[] consts, "
-        "int first_free) -> Tensor[]");
+        "int first_free, int per=1) -> Tensor[]");
 }
 
 TORCH_LIBRARY_IMPL(torchprobe, CPU, m) {

@@ -168,7 +168,7 @@ class Planner:
             N, K = prediction.num_agents, prediction.num_modes
             solved = with_mode_probs(repeat_scene(scene, C), candidate_probs.reshape(B * C, N, K).to(dtype))
         per = B * C * G // solved.batch_size
-        ref_rows = reference.repeat_interleave(G, dim=1).reshape(B * C * G, T + 1, 4)
+        ref_rows = reference[:, :, None].expand(B, C, G, T + 1, 4).reshape(B * C * G, T + 1, 4)
         u0 = initial_guesses(cfg.guesses, warm_start, B, T, cfg.accel_bounds, cfg.yaw_rate_bounds, dtype, device,
                              reference=reference, dt=oc.dt).reshape(B * C * G, T, 2)
 
@@ -177,7 +177,7 @@ class Planner:
             # the native solve reads the scene-level tensors: only the rows' starts and references are its own
             names = tuple(t.name for t in self.objective.terms if t.weight != 0.0)
             best_u, iters, converged, history, aux, final = native_solve(
-                cfg, solved, solved.state0.repeat_interleave(per, dim=0), ref_rows, u0, bounds, names)
+                cfg, solved, solved.state0[:, None].expand(-1, per, 4).reshape(-1, 4), ref_rows, u0, bounds, names)
             rows = None
         else:
             rows = with_reference(repeat_scene(solved, per), ref_rows)
@@ -193,7 +193,7 @@ class Planner:
                 score = score + 1e6 * viol
             if candidate_cost is not None:
                 score = score + candidate_cost.to(score).repeat_interleave(G, dim=1).reshape(-1)
-            score = torch.where(torch.isfinite(score), score, torch.full_like(score, math.inf))
+            score = score.nan_to_num(nan=math.inf, posinf=math.inf, neginf=math.inf)  # never chosen
             brake = -cfg.accel_bounds[0]
             if cfg.safety.enabled:  # a row that fails the final check is never chosen
                 score, row_ok, row_margin, rejected = self._safe_scores(score, final.states, rows, aux, B, oc.dt)
@@ -210,8 +210,8 @@ class Planner:
             risk = final.risk[pick]
             violation = viol[pick] if viol is not None else torch.zeros(B, dtype=dtype, device=device)
 
-            bad = ~(torch.isfinite(controls).flatten(1).all(1) & torch.isfinite(states).flatten(1).all(1)
-                    & torch.isfinite(total))
+            # NaN and inf survive the sum: one test for the three
+            bad = ~torch.isfinite(controls.sum((1, 2)) + states.sum((1, 2)) + total)
             decel = min(cfg.fallback_decel, brake)  # never beyond the control bounds
             if cfg.safety.enabled:
                 unsafe = ~torch.isfinite(score.view(B, C * G).amin(1)) & ~bad
@@ -239,19 +239,23 @@ class Planner:
                      dt: float):
         """The final check of every row, in one call. Returns the scores with the failing
         rows set to inf, ok (R,), margin (R,) and per scene the number of rows that
-        failed (B,). The agents' bodies and guarded modes per row come from the solve's
-        ``aux`` where it left them (the native solve always does), else from ``rows``."""
+        failed (B,). The agents' bodies and guarded modes come from the solve's ``aux``
+        where it left them (the native solve always does, per scene), else from ``rows``."""
         cfg = self.cfg
         native = resolve(cfg.backend, states.device)
-        bodies = aux.get("safety_bodies")
-        if bodies is None:
-            bodies = agent_bodies(rows.prediction.means, cfg.safety, dt, native)
-        static = aux.get("safety_static")  # the footprint term's, where it ran
-        if static is not None:
-            guarded = static[1] > 0
+        if "safety_scene" in aux:  # the native solve's: per scene, `per` rows to a scene
+            bodies, guarded, per = aux["safety_scene"]
         else:
-            guarded = guarded_modes(rows.prediction.probs, rows.prediction.mask, cfg.safety.prob_floor)
-        res = check_bodies(states, bodies, guarded, cfg.safety, -cfg.accel_bounds[0], dt, native)
+            per = 1
+            bodies = aux.get("safety_bodies")
+            if bodies is None:
+                bodies = agent_bodies(rows.prediction.means, cfg.safety, dt, native)
+            static = aux.get("safety_static")  # the footprint term's, where it ran
+            if static is not None:
+                guarded = static[1] > 0
+            else:
+                guarded = guarded_modes(rows.prediction.probs, rows.prediction.mask, cfg.safety.prob_floor)
+        res = check_bodies(states, bodies, guarded, cfg.safety, -cfg.accel_bounds[0], dt, native, per)
         failed = ~res.ok
         return score.masked_fill(failed, math.inf), res.ok, res.min_margin, failed.view(B, -1).sum(1)
 

@@ -9,6 +9,7 @@ from typing import Optional
 
 import torch
 
+from ..config import PLANNER_GUESSES
 from ..tracking import wrap_angle
 
 Tensor = torch.Tensor
@@ -50,32 +51,26 @@ def initial_guesses(names: tuple[str, ...], warm_start: Tensor | None, batch_siz
     """
     B, T = batch_size, horizon
     C = 1 if reference is None else reference.shape[1]
-    zeros = torch.zeros(B, C, T, 2, dtype=dtype, device=device)
-    t = torch.arange(T, device=device)
-    doublet = torch.where(t < T // 2, 1.0, -1.0).to(dtype)
-    ref_u = None
-    if reference is not None and "reference" in names:
-        ref_u = reference_controls(reference.to(dtype=dtype, device=device), dt, accel_bounds, yaw_bounds)
-    out = []
-    for name in names:
-        u = zeros.clone()
+    for name in names:  # before any tensor work: a typo fails fast
+        if name not in PLANNER_GUESSES:
+            raise ValueError(f"guesses: unknown guess {name!r}")
+    if "reference" in names and reference is None:
+        raise ValueError("guesses: the 'reference' guess needs the candidate references")
+    # one tensor filled in place: a one-scene replan is bound by the count of small torch calls
+    out = torch.zeros(B, C, len(names), T, 2, dtype=dtype, device=device)
+    for g, name in enumerate(names):
         if name == "warm":
             if warm_start is not None:
-                u = warm_start.to(dtype=dtype, device=device)[:, None].expand(B, C, T, 2).clone()
+                out[:, :, g] = warm_start.to(dtype=dtype, device=device)[:, None]
         elif name == "reference":
-            if ref_u is None:
-                raise ValueError("guesses: the 'reference' guess needs the candidate references")
-            u = ref_u.clone()
+            out[:, :, g] = reference_controls(reference.to(dtype=dtype, device=device), dt, accel_bounds, yaw_bounds)
         elif name == "brake":
-            u[..., 0] = 0.6 * accel_bounds[0]
+            out[:, :, g, :, 0] = 0.6 * accel_bounds[0]
         elif name == "accelerate":
-            u[..., 0] = 0.6 * accel_bounds[1]
-        elif name == "left":
-            u[..., 1] = -0.4 * yaw_bounds[1] * doublet  # y points down on screen in highway-env: left is -y
-        elif name == "right":
-            u[..., 1] = 0.4 * yaw_bounds[1] * doublet
-        elif name != "coast":
-            raise ValueError(f"guesses: unknown guess {name!r}")
-        out.append(u)
-    stacked = torch.stack(out, dim=2)  # (B, C, G, T, 2)
-    return stacked if reference is not None else stacked[:, 0]
+            out[:, :, g, :, 0] = 0.6 * accel_bounds[1]
+        elif name in ("left", "right"):
+            # a yaw-rate doublet; y points down on screen in highway-env: left is -y
+            sign = -1.0 if name == "left" else 1.0
+            out[:, :, g, : T // 2, 1] = sign * 0.4 * yaw_bounds[1]
+            out[:, :, g, T // 2:, 1] = -sign * 0.4 * yaw_bounds[1]
+    return out if reference is not None else out[:, 0]

@@ -47,7 +47,7 @@ def native_solve(cfg: PlannerConfig, scene: PreparedScene, state0: Tensor, refer
     terms of non-zero weight (all among utility, safety, information, footprint, chance).
     Returns best controls (R, T, 2), iterations (R,), converged (R,), history
     (iterations run, R), aux, :class:`RowValues`."""
-    args, aux = _arguments(cfg, scene, state0, reference, u0, unsquash(u0, bounds), bounds)
+    args, aux = _arguments(cfg, scene, state0, reference, u0, unsquash(u0, centre_half(bounds)), bounds)
     best_u, best_f, iters, converged, history, states, terms, risk, info, viol = torch.ops.torchprobe.adam_solve(*args)
     ran = int(iters.max()) if iters.numel() else 0
     values = RowValues(total=best_f, terms={name: terms[:, _TERM_COLUMNS[name]] for name in term_names},
@@ -90,20 +90,19 @@ def _arguments(cfg: PlannerConfig, scene: PreparedScene, state0: Tensor, referen
         foot_consts, first_free = [*fc[:7], fc[8]], fc[7]
         foot_args = [bodies.middle, bodies.tangent, screen2, bodies.extra, guarded, bodies.at, bodies.velocity,
                      offsets]
-        # what the final check and the final evaluation (FootprintTerm's cache) read, per row
-        scene_of = torch.arange(R, device=device) // per
-        aux["safety_bodies"] = bodies.rows(scene_of)
-        aux["safety_static"] = (aux["safety_bodies"], guarded[scene_of], screen2[scene_of], offsets, rss, fc, True)
+        # what the final check reads: the scene-level bodies, `per` rows to a scene
+        aux["safety_scene"] = (bodies, guarded > 0, per)
     if info:
         S_k, Cbar, phi = scene.info_static
         info_args = [scene.static_logits, phi, scene.log_weights, S_k, Cbar]
     else:
         info_args = [None] * 5
-    centre, half = centre_half(bounds)
+    (alo, ahi), (ylo, yhi) = bounds.tolist()  # as centre_half's, in Python floats
     consts = [oc.dt, oc.alpha1, oc.alpha2, oc.alpha3 if info else 0.0, oc.risk.alpha, oc.barrier.L, oc.barrier.beta,
               oc.behaviour.distance_cap, oc.info.tau, cfg.lr, cfg.tol,
               cfg.safety.weight if cfg.safety.enabled else 0.0,
-              *centre.tolist(), *half.tolist(), *scene.q.tolist(), *scene.r.tolist(), oc.turn_speed]
+              0.5 * (alo + ahi), 0.5 * (ylo + yhi), 0.5 * (ahi - alo), 0.5 * (yhi - ylo),
+              *scene.q.tolist(), *scene.r.tolist(), oc.turn_speed]
     ints = [cfg.iterations, cfg.patience, int(oc.utility.frame == "reference"), int(oc.risk.about == "reference"),
             int(oc.info.tau_scale == "per_mode")]
     args = [state0, z0, u0, reference, per, p.means, scene.prec, scene.bures2, p.probs, scene.mask,

@@ -22,7 +22,8 @@ def squash(z: Tensor, bounds) -> Tensor:
     return c + h * torch.tanh(z)
 
 
-def unsquash(u: Tensor, bounds: Tensor, margin: float = 1e-3) -> Tensor:
-    """Inverse of :func:`squash`; controls at or past a bound map just inside it."""
-    c, h = centre_half(bounds)
+def unsquash(u: Tensor, bounds, margin: float = 1e-3) -> Tensor:
+    """Inverse of :func:`squash` (``bounds`` as there); controls at or past a bound map
+    just inside it."""
+    c, h = bounds if isinstance(bounds, tuple) else centre_half(bounds)
     return torch.atanh(((u - c) / h).clamp(-1 + margin, 1 - margin))

@@ -242,12 +242,16 @@ def check_plans(states: Tensor, prediction: GaussianMixture, cfg: SafetyConfig, 
 
 
 def check_bodies(states: Tensor, bodies: AgentBodies, guarded: Tensor, cfg: SafetyConfig, brake: float, dt: float,
-                 native: bool = False) -> SafetyCheck:
-    """:func:`check_plans` against the modes' ``bodies`` (B, N, K, T), of which
-    ``guarded`` (B, N, K) bool are guarded (:func:`guarded_modes`)."""
+                 native: bool = False, per: int = 1) -> SafetyCheck:
+    """:func:`check_plans` of plans ``states (B·per, T+1, 4)`` against the modes'
+    ``bodies`` (B, N, K, T), of which ``guarded`` (B, N, K) bool are guarded
+    (:func:`guarded_modes`); ``per`` consecutive plans to a scene."""
     with torch.no_grad():
         if native:
-            return _check_native(states, guarded, cfg, brake, dt, bodies)
+            return _check_native(states, guarded, cfg, brake, dt, bodies, per)
+        if per != 1:
+            scene_of = torch.arange(states.shape[0], device=states.device) // per
+            bodies, guarded = bodies.rows(scene_of), guarded[scene_of]
         means = bodies.middle.movedim(0, -1)  # (B, N, K, T, 2)
         ego = states[:, 1:]  # (B, T, 4)
         guarded = guarded[..., None]  # (B, N, K, 1)
@@ -278,7 +282,7 @@ def check_bodies(states: Tensor, bodies: AgentBodies, guarded: Tensor, cfg: Safe
 
 
 def _check_native(states: Tensor, guarded: Tensor, cfg: SafetyConfig, brake: float, dt: float,
-                  bodies: AgentBodies) -> SafetyCheck:
+                  bodies: AgentBodies, per: int = 1) -> SafetyCheck:
     ego = states[:, 1:]
     T = ego.shape[1]
     steps = list(RSS_STEPS) if cfg.terminal and bodies.heading.shape[1] > 0 else []
@@ -286,6 +290,6 @@ def _check_native(states: Tensor, guarded: Tensor, cfg: SafetyConfig, brake: flo
               cfg.width + cfg.lateral_margin, float(brake), cfg.leader_brake, float(dt), FOLLOWER_COS]
     footprint_ok, terminal_ok, margin = torch.ops.torchprobe.check_plans(
         ego, bodies.middle, bodies.tangent, bodies.heading, bodies.known, bodies.extra, guarded, bodies.at,
-        bodies.velocity, bodies.offsets.to(ego.dtype), steps, consts, first_free_step(cfg, dt, T))
+        bodies.velocity, bodies.offsets.to(ego.dtype), steps, consts, first_free_step(cfg, dt, T), per)
     return SafetyCheck(ok=footprint_ok & terminal_ok, footprint_ok=footprint_ok, terminal_ok=terminal_ok,
                        min_margin=margin)
