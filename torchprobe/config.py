@@ -537,7 +537,8 @@ class PlannerConfig(CheckedConfig):
     yaw_rate_bounds: tuple[float, float] = (-0.5, 0.5)  # [rad/s]
     # initial guesses solved side by side (planner/guesses.py). "reference" halves the
     # objective gap to IPOPT from a cold start, but with it the intersection's Monte Carlo
-    # collided once (a turning car taken for a follower; docs/performance.md): not the default
+    # collided once (the escape stopped the ego in a lane a car was turning into; see
+    # docs/performance.md): not the default
     guesses: tuple[str, ...] = ("warm", "coast", "brake", "accelerate")
     fallback_decel: float = 3.0  # [m/s²] braking of the safe fallback plan
     compile: bool = False  # torch.compile the Adam step (eager stays the reference)

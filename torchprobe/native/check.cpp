@@ -137,7 +137,7 @@ std::vector<at::Tensor> check_plans(const at::Tensor& ego, const at::Tensor& mid
   const std::vector<double> consts(consts_ref.begin(), consts_ref.end());
   TORCH_CHECK(consts.size() == 10, "check_plans: expected 10 constants, got ", consts.size());
   TORCH_CHECK(ego.dim() == 3 && ego.size(2) == 4, "check_plans: ego must be (P, T, 4), got ", ego.sizes());
-  TORCH_CHECK(heading.dim() == 4, "check_plans: heading must be (P, N, K, T), got ", heading.sizes());
+  TORCH_CHECK(heading.dim() == 4, "check_plans: heading must be (B, N, K, T), got ", heading.sizes());
   const int64_t P = ego.size(0), T = ego.size(1), N = heading.size(1), K = heading.size(2), C = offsets.size(0);
   const int64_t B = heading.size(0);
   TORCH_CHECK(per >= 1 && B * per == P, "check_plans: ", P, " plans are not ", per, " per scene of ", B);

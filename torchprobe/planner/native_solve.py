@@ -72,7 +72,6 @@ def _arguments(cfg: PlannerConfig, scene: PreparedScene, state0: Tensor, referen
     oc = scene.cfg
     R, T = u0.shape[:2]
     per = R // scene.batch_size
-    device = u0.device
     p = scene.prediction
     info = oc.alpha3 > 0
     if info and scene.static_logits is None:
