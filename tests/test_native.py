@@ -166,7 +166,7 @@ def test_a_check_of_several_plans_per_scene_equals_the_check_of_each_row(per):
     cfg = SafetyConfig(circles=2, check_margin=0.3)
     s = random_scene(6, num_agents=3, num_modes=3, horizon=25, dtype=torch.float64, seed=11)
     p = s.prediction
-    states = torch.cat([_plans_near_agents(p.means, seed) for seed in range(per)], 0)  # (per B, T+1, 4) ...
+    states = torch.cat([_plans_near_agents(p.means, seed) for seed in range(per)], 0)  # (per·B, T+1, 4), plan-major
     B = p.means.shape[0]
     states = states.view(per, B, *states.shape[1:]).transpose(0, 1).reshape(B * per, *states.shape[1:])  # scene-major
     bodies = agent_bodies(p.means, cfg, 0.1)

@@ -83,8 +83,8 @@ def build_lock(name: str, wait_s: float = BUILD_WAIT_S) -> Iterator[None]:
 
     torch's own lock is a file that every ``cpp_extension.load`` creates, even when
     nothing needs rebuilding, and that other processes wait on with no timeout: a
-    process killed while holding it (a killed evaluation worker, found in CI) made every
-    later process wait forever. Every load here holds this lock around torch's, so a
+    process killed while holding it (an evaluation worker stopped mid-load) would make
+    every later process wait forever. Every load here holds this lock around torch's, so a
     torch lock found while holding it was left by a killed process and is removed (with
     a warning). Waits at most ``wait_s`` for another process's build, then raises
     :class:`NativeBuildError` (``load`` then reports the kernels unavailable)."""
