@@ -94,6 +94,44 @@ def test_objective_and_gradient_equal_autograd_where_the_yaw_authority_binds(nam
         assert torch.allclose(g_n, g_a, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("K, M", [(1, 16), (2, 7), (3, 32), (5, 1), (7, 40)])
+def test_information_term_equals_autograd_for_any_modes_and_particles(K, M):
+    """The particle KL's paths: modes 1 to 6 in blocks of particles (M padded to whole
+    blocks with weightless particles), 7 in the general loops; a mode of probability 0
+    (its Z_k underflows, nothing reads its KL) and a probed mode whose logits all lie
+    far below the others' (its q must be formed in the log domain)."""
+    cfg = _cfg("probing", {})
+    s = random_scene(4, num_agents=2, num_modes=K, horizon=25, num_particles=M, dtype=torch.float64, seed=K)
+    if K > 1:
+        probs = s.prediction.probs.clone()
+        probs[0, 0, 0] = 0.0
+        probs[0, 0] /= probs[0, 0].sum()
+        s = dataclasses.replace(s, prediction=dataclasses.replace(s.prediction, probs=probs))
+    scene, rows = _rows(cfg, s)
+    z = torch.randn(8, 25, 2, generator=torch.Generator().manual_seed(K), dtype=torch.float64)
+    bounds = _bounds(cfg, torch.float64)
+    obj = adam.build_objective(dataclasses.replace(cfg, backend="torch"))
+    ev = obj(rows, squash(z, bounds), {}).evaluation
+    if K > 1:
+        assert not bool(ev.diagnostics["probe_allowed"][:2, 0, 0].any())  # probability 0: never probed
+        # scene 1's first mode probed in its first row (rows 2, 3): its logits moved far down
+        n, k = [int(i) for i in ev.diagnostics["probe_allowed"][2].nonzero()[0]]
+        logits = scene.static_logits.clone()
+        logits[1, n, k] -= 800.0
+        S, Cbar, phi = scene.info_static
+        S = S.clone()
+        S[1, n, k] -= 800.0 * scene.log_weights[1, n].exp().sum()
+        scene = dataclasses.replace(scene, static_logits=logits, info_static=(S, Cbar, phi))
+        rows = dataclasses.replace(rows, static_logits=logits.repeat_interleave(2, 0),
+                                   info_static=tuple(x.repeat_interleave(2, 0) for x in (S, Cbar, phi)))
+    f_n, g_n = native_objective(cfg, scene, rows, z, bounds)
+    f_a, g_a = _autograd(cfg, rows, z, bounds)
+    if K > 1 and M > 1:  # one mode or one particle: nothing to learn, the term is 0
+        assert float(obj(rows, squash(z, bounds), {}).terms["information"].abs().min()) > 1e-6
+    assert torch.allclose(f_n, f_a, rtol=1e-12, atol=1e-10)
+    assert torch.allclose(g_n, g_a, rtol=1e-9, atol=1e-9)
+
+
 def test_gradient_equals_central_differences_with_every_term_active():
     # a car close ahead in the lane: the footprint and the RSS term cost something,
     # the soft barrier and the information term too

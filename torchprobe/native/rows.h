@@ -14,6 +14,14 @@
 
 namespace torchprobe_native {
 
+// the elementary functions below are inlined wherever they are called: a call in a loop
+// stops it vectorising, and GCC's inliner gives up on them in the larger kernels
+#if defined(__GNUC__)
+#define TORCHPROBE_INLINE inline __attribute__((always_inline))
+#else
+#define TORCHPROBE_INLINE inline
+#endif
+
 template <typename scalar_t>
 inline scalar_t softplus(scalar_t z) {  // torch.nn.functional.softplus (beta 1, threshold 20)
   return z > scalar_t(20) ? z : std::log1p(std::exp(z));
@@ -27,7 +35,7 @@ inline scalar_t softplus(scalar_t z) {  // torch.nn.functional.softplus (beta 1,
 // inf; NaN stays NaN. log: x = 2^e m with m in [sqrt(1/2), sqrt(2)), log m = 2 atanh(s),
 // s = (m - 1) / (m + 1), by its odd series; for positive normal x (below the smallest
 // normal it gives -inf, for a negative x or NaN NaN, for inf inf).
-inline double fast_exp(double x) {
+TORCHPROBE_INLINE double fast_exp(double x) {
   const double shift = 6755399441055744.0;  // 1.5 * 2^52: adding it rounds to an integer in the low bits
   const double xc = x < -708.0 ? -708.0 : (x > 709.0 ? 709.0 : x);
   const double t = xc * 1.4426950408889634 + shift, n = t - shift;
@@ -55,7 +63,7 @@ inline double fast_exp(double x) {
   return y;
 }
 
-inline float fast_exp(float x) {
+TORCHPROBE_INLINE float fast_exp(float x) {
   const float shift = 12582912.0f;  // 1.5 * 2^23
   const float xc = x < -87.0f ? -87.0f : (x > 88.0f ? 88.0f : x);
   const float t = xc * 1.44269504f + shift, n = t - shift;
@@ -77,7 +85,7 @@ inline float fast_exp(float x) {
   return y;
 }
 
-inline double fast_log(double x) {
+TORCHPROBE_INLINE double fast_log(double x) {
   const int64_t bits = std::bit_cast<int64_t>(x);
   // exponent and mantissa in [1, 2), then the mantissa moved into [sqrt(1/2), sqrt(2))
   int64_t e = ((bits >> 52) & 0x7ff) - 1023;
@@ -107,7 +115,7 @@ inline double fast_log(double x) {
   return x != x ? x : out;  // NaN stays NaN
 }
 
-inline float fast_log(float x) {
+TORCHPROBE_INLINE float fast_log(float x) {
   const int32_t bits = std::bit_cast<int32_t>(x);
   int32_t e = ((bits >> 23) & 0xff) - 127;
   int32_t mb = (bits & 0x007fffff) | 0x3f800000;
@@ -134,7 +142,7 @@ inline float fast_log(float x) {
 // fast_exp: expm1 by its Taylor polynomial where |2x| < 0.35 (so that tanh keeps its
 // relative precision near 0), by fast_exp - 1 elsewhere; a few ulps from the library's.
 template <typename scalar_t>
-inline scalar_t fast_tanh(scalar_t x) {
+TORCHPROBE_INLINE scalar_t fast_tanh(scalar_t x) {
   constexpr bool wide = sizeof(scalar_t) == 8;
   const scalar_t ax = x < 0 ? -x : x, y = scalar_t(-2) * ax;
   scalar_t p = wide ? scalar_t(1.0 / 6227020800.0) : scalar_t(1.0 / 40320.0);  // 1/13! or 1/8!
@@ -221,6 +229,15 @@ scalar_t footprint_row(const scalar_t* eb, const scalar_t* middle, const scalar_
   scalar_t acc = 0;
   for (int64_t nk = 0; nk < N * K; ++nk) {
     const scalar_t w0 = guarded[nk];
+    // most modes are nowhere near the plan: one vectorised pass finds whether any step is
+    int64_t near = 0;
+#pragma omp simd reduction(+ : near)
+    for (int64_t t = 0; t < T; ++t) {
+      const int64_t e = nk * T + t;
+      const scalar_t dx = eb[t * 4] - middle[e], dy = eb[t * 4 + 1] - middle[plane + e];
+      near += dx * dx + dy * dy < screen2[e] ? 1 : 0;
+    }
+    if (near == 0) continue;
     for (int64_t t = 0; t < T; ++t) {
       const int64_t e = nk * T + t;
       const scalar_t x = eb[t * 4], y = eb[t * 4 + 1];
@@ -306,13 +323,14 @@ scalar_t soft_barrier_row(const scalar_t* ego, int64_t ego_stride, const scalar_
   buf.resize(8 * NKT + 4 * T);
   scalar_t* ex = buf.data();
   scalar_t* ey = ex + NKT;
-  scalar_t* rx = ey + NKT;  // where the risk is measured from
-  scalar_t* ry = rx + NKT;
-  scalar_t* pe = ry + NKT;  // p_k per entry
+  scalar_t* pe = ey + NKT;  // p_k per entry
   scalar_t* lv = pe + NKT;  // 1 for a real agent, 0 for padding (its risk only: the cutoff reads it)
   scalar_t* gx = lv + NKT;
   scalar_t* gy = gx + NKT;
-  scalar_t* step = gy + NKT;  // (4, T): the plan's x, y, then the risk positions' x, y
+  // where the risk is measured from: the plan itself (the default) reads ex, ey, not a copy
+  scalar_t* rx = on_plan ? ex : gy + NKT;
+  scalar_t* ry = on_plan ? ey : gy + 2 * NKT;
+  scalar_t* step = gy + 3 * NKT;  // (4, T): the plan's x, y, then the risk positions' x, y
   for (int64_t t = 0; t < T; ++t) {
     step[t] = ego[t * ego_stride];
     step[T + t] = ego[t * ego_stride + 1];
@@ -326,10 +344,15 @@ scalar_t soft_barrier_row(const scalar_t* ego, int64_t ego_stride, const scalar_
       const int64_t e = nk * T + t;
       ex[e] = step[t];
       ey[e] = step[T + t];
-      rx[e] = step[2 * T + t];
-      ry[e] = step[3 * T + t];
       pe[e] = p;
       lv[e] = live;
+    }
+    if (!on_plan) {
+#pragma omp simd
+      for (int64_t t = 0; t < T; ++t) {
+        rx[nk * T + t] = step[2 * T + t];
+        ry[nk * T + t] = step[3 * T + t];
+      }
     }
   }
   const scalar_t one = 1, zero = 0, half = 0.5, cap = 20;
@@ -492,6 +515,114 @@ void kl_agent_backward(const scalar_t* g, const scalar_t* pi, const scalar_t* q,
 #pragma omp simd reduction(+ : acc)
     for (int64_t m = 0; m < M; ++m) acc += pk[m] * inner[m];
     grad[k] -= acc;
+  }
+}
+
+// kl_agent and kl_agent_backward in two passes over the particles for K modes known at
+// compile time: the first forms each particle's softmax over the modes, L_m, and the sums
+// Z_k and sum_m w_m L_m, keeping pi (K, M); the second the gradient's sums over q_km =
+// w_m pi_km / Z_k without storing q. The particles run in blocks of kBlock lanes whose
+// accumulators are arrays, so that the blocks vectorise whatever K is. g (K): each KL's
+// weight; writes kl (K) and grad (K, with respect to dist). A mode of weight 0 needs no q
+// (its pi enters the gradient, its q_k does not): where its Z_k underflows (a mode of
+// probability 0: log p_k is log of the smallest normal) its KL, which nothing reads, is 0.
+// Returns false, having written nothing but pi, where M is not a whole number of blocks or
+// the Z_k of a weighted mode is so small (or not finite) that q must be formed in the log
+// domain: the caller then runs the two above.
+template <int KK, typename scalar_t>
+bool kl_agent_fused(const scalar_t* dist, const scalar_t* s, const scalar_t* c, const scalar_t* w,
+                    const scalar_t* S, scalar_t Cbar, const scalar_t* g, int64_t M, scalar_t* kl, scalar_t* grad,
+                    scalar_t* pi) {
+  constexpr int kBlock = 16;
+  if (M % kBlock != 0) return false;
+  scalar_t d[KK];
+  for (int k = 0; k < KK; ++k) d[k] = dist[k];
+  scalar_t zb[KK][kBlock] = {}, wb[kBlock] = {};
+  for (int64_t m0 = 0; m0 < M; m0 += kBlock) {
+#pragma omp simd
+    for (int j = 0; j < kBlock; ++j) {
+      const int64_t m = m0 + j;
+      const scalar_t cm = c[m], wm = w[m];
+      scalar_t l[KK];
+      scalar_t top = -std::numeric_limits<scalar_t>::infinity();
+#pragma GCC unroll 8
+      for (int k = 0; k < KK; ++k) {
+        l[k] = s[k * M + m] + cm * d[k];
+        top = l[k] > top ? l[k] : top;
+      }
+      scalar_t sum = 0;
+#pragma GCC unroll 8
+      for (int k = 0; k < KK; ++k) {
+        l[k] = fast_exp(l[k] - top);
+        sum += l[k];
+      }
+      const scalar_t inv = scalar_t(1) / sum;
+      wb[j] += wm * (top + fast_log(sum));
+#pragma GCC unroll 8
+      for (int k = 0; k < KK; ++k) {
+        const scalar_t p = l[k] * inv;
+        pi[k * M + m] = p;
+        zb[k][j] += wm * p;
+      }
+    }
+  }
+  const scalar_t tiny = std::numeric_limits<scalar_t>::min() * scalar_t(1e8);
+  scalar_t z[KK], zi[KK], wL = 0, gsum = 0;
+  for (int j = 0; j < kBlock; ++j) wL += wb[j];
+  bool skipped[KK];
+  for (int k = 0; k < KK; ++k) {
+    z[k] = 0;
+    for (int j = 0; j < kBlock; ++j) z[k] += zb[k][j];
+    skipped[k] = !(z[k] > tiny) && g[k] == 0 && std::isfinite(z[k]);
+    if (!(z[k] > tiny) && !skipped[k]) return false;
+    zi[k] = skipped[k] ? scalar_t(0) : scalar_t(1) / z[k];
+    gsum += g[k];
+  }
+  scalar_t gk[KK];
+  for (int k = 0; k < KK; ++k) gk[k] = g[k];
+  scalar_t ab[KK][kBlock] = {}, bb[KK][kBlock] = {};
+  for (int64_t m0 = 0; m0 < M; m0 += kBlock) {
+#pragma omp simd
+    for (int j = 0; j < kBlock; ++j) {
+      const int64_t m = m0 + j;
+      const scalar_t cm = c[m], wm = w[m];
+      scalar_t inner = -wm * gsum;
+#pragma GCC unroll 8
+      for (int k = 0; k < KK; ++k) {
+        const scalar_t q = wm * pi[k * M + m] * zi[k];
+        inner += gk[k] * q;
+        ab[k][j] += q * cm;
+      }
+      inner *= cm;
+#pragma GCC unroll 8
+      for (int k = 0; k < KK; ++k) bb[k][j] += pi[k * M + m] * inner;
+    }
+  }
+  for (int k = 0; k < KK; ++k) {
+    scalar_t a = 0, b = 0;
+    for (int j = 0; j < kBlock; ++j) {
+      a += ab[k][j];
+      b += bb[k][j];
+    }
+    kl[k] = skipped[k] ? scalar_t(0) : std::log(z[k]) - (S[k] + Cbar * d[k] - wL);
+    grad[k] = gk[k] * (a - Cbar) - b;
+  }
+  return true;
+}
+
+// kl_agent_fused for this K where it is instantiated (1 to 6 modes); false otherwise.
+template <typename scalar_t>
+bool kl_agent_fused_any(int64_t K, const scalar_t* dist, const scalar_t* s, const scalar_t* c, const scalar_t* w,
+                        const scalar_t* S, scalar_t Cbar, const scalar_t* g, int64_t M, scalar_t* kl, scalar_t* grad,
+                        scalar_t* pi) {
+  switch (K) {
+    case 1: return kl_agent_fused<1>(dist, s, c, w, S, Cbar, g, M, kl, grad, pi);
+    case 2: return kl_agent_fused<2>(dist, s, c, w, S, Cbar, g, M, kl, grad, pi);
+    case 3: return kl_agent_fused<3>(dist, s, c, w, S, Cbar, g, M, kl, grad, pi);
+    case 4: return kl_agent_fused<4>(dist, s, c, w, S, Cbar, g, M, kl, grad, pi);
+    case 5: return kl_agent_fused<5>(dist, s, c, w, S, Cbar, g, M, kl, grad, pi);
+    case 6: return kl_agent_fused<6>(dist, s, c, w, S, Cbar, g, M, kl, grad, pi);
+    default: return false;
   }
 }
 

@@ -62,12 +62,13 @@ struct Work {
   // ref_row, whose reference stays the same over its iterations (row_setup): ref_trig the
   // reference headings' cos and sin (T, 2), riskpos its positions (T, 2)
   // lam, g: the chance term's multipliers and margins (N, K, T), the row's own; c_scratch its per-step work
-  // ddx, ddy: the information term's distance derivatives (K, T each, x and y); plan_xy, ginfo
-  // its positions and gradient (2, T)
+  // ddx, ddy: the information term's distance derivatives (K, T each, x and y), th_k the
+  // tanh of each distance (K, T); plan_xy, ginfo its positions and gradient (2, T), kxy the
+  // positions repeated per mode (2, K, T)
   // u: the commanded controls (T, 2); yaw: the yaw rates applied (T), auth and dauth the
   // yaw authority s(v_t) and its derivative in v_t (T each)
   std::vector<scalar_t> u, yaw, auth, dauth, tz, x, trig, ref_trig, G, Gu, gpos, gfoot, risk, riskpos, dist, kl,
-      pi, qq, scratch, gk, gd, ddx, ddy, plan_xy, ginfo, lam, g, c_scratch;
+      pi, qq, scratch, gk, gd, ddx, ddy, th_k, kxy, plan_xy, ginfo, lam, g, c_scratch;
   std::vector<char> clamp;
   // the latest evaluation's unweighted terms (utility, safety, information, footprint, chance),
   // largest chance-constraint violation and Info^i per agent (N): what the planner reports
@@ -78,7 +79,7 @@ struct Work {
       : u(p.T * 2), yaw(p.T), auth(p.T), dauth(p.T), tz(p.T * 2), x((p.T + 1) * 4), trig((p.T + 1) * 2),
         ref_trig(p.T * 2), G(p.T * 4), Gu(p.T * 2), gpos(p.T * 2), gfoot(p.T * 4), risk(p.N * p.K * p.T),
         riskpos(p.T * 2), dist(p.K), kl(p.K), pi(p.K * p.M), qq(p.K * p.M), scratch(3 * p.M), gk(p.K), gd(p.K),
-        ddx(p.K * p.T), ddy(p.K * p.T), plan_xy(2 * p.T), ginfo(2 * p.T),
+        ddx(p.K * p.T), ddy(p.K * p.T), th_k(p.K * p.T), kxy(2 * p.K * p.T), plan_xy(2 * p.T), ginfo(2 * p.T),
         lam(p.c_centres ? p.N * p.K * p.T : 0), g(p.c_centres ? p.N * p.K * p.T : 0),
         c_scratch(p.c_centres ? (2 * p.c_circles + 5) * p.T : 0), clamp(p.T),
         terms{0, 0, 0, 0, 0}, violation(0), info(p.N) {}
@@ -308,6 +309,13 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       py[t] = x[(t + 1) * 4 + 1];
       gx[t] = gy[t] = 0;
     }
+    scalar_t* kx = w.kxy.data();
+    scalar_t* ky = kx + K * T;
+    for (int64_t k = 0; k < K; ++k)
+      for (int64_t t = 0; t < T; ++t) {
+        kx[k * T + t] = px[t];
+        ky[k * T + t] = py[t];
+      }
     for (int64_t n = 0; n < N; ++n) {
       if (!p.mask[s * N + n]) continue;
       const int64_t sn = s * N + n;
@@ -315,7 +323,9 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       for (int64_t k = 0; k < K; ++k) {  // risk cutoff (information.risk_cutoff_mask), and p_k > 0
         const scalar_t pk = p.probs[sn * K + k];
         scalar_t peak = -std::numeric_limits<scalar_t>::infinity();
-        for (int64_t t = 0; t < T; ++t) peak = std::max(peak, w.risk[(n * K + k) * T + t]);
+        const scalar_t* rk = w.risk.data() + (n * K + k) * T;
+#pragma omp simd reduction(max : peak)
+        for (int64_t t = 0; t < T; ++t) peak = rk[t] > peak ? rk[t] : peak;
         if (p.per_mode) peak = peak / std::max(pk, scalar_t(1e-12));
         const bool allowed = peak <= p.tau && pk > 0;
         w.gk[k] = allowed ? -p.a3 / scalar_t(K) : scalar_t(0);
@@ -325,33 +335,43 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       const scalar_t* mu = p.means + sn * K * T * 2;
       // behaviour.distance_feature; its derivative (1 - tanh^2(d / d_max)) (ego - mu) / d kept
       // per mode and step (planar x, y) for the gradient
+      // one loop over the K T entries (the plan's positions repeated per mode in kx, ky), so
+      // that it vectorises without a remainder per mode
       const scalar_t inv_cap = scalar_t(1) / p.d_max;
+      scalar_t* fx = w.ddx.data();
+      scalar_t* fy = w.ddy.data();
+      scalar_t* th_k = w.th_k.data();
+#pragma omp simd
+      for (int64_t e = 0; e < K * T; ++e) {
+        const scalar_t dx = kx[e] - mu[e * 2], dy = ky[e] - mu[e * 2 + 1];
+        const scalar_t d = std::sqrt(dx * dx + dy * dy + scalar_t(1e-12)), th = torchprobe_native::fast_tanh(d * inv_cap);
+        th_k[e] = th;
+        const scalar_t c = (scalar_t(1) - th * th) / d;
+        fx[e] = c * dx;
+        fy[e] = c * dy;
+      }
       for (int64_t k = 0; k < K; ++k) {
         scalar_t acc = 0;
-        scalar_t* fx = w.ddx.data() + k * T;
-        scalar_t* fy = w.ddy.data() + k * T;
-        const scalar_t* mk = mu + k * T * 2;
-#pragma omp simd reduction(+ : acc)
-        for (int64_t t = 0; t < T; ++t) {
-          const scalar_t dx = px[t] - mk[t * 2], dy = py[t] - mk[t * 2 + 1];
-          const scalar_t d = std::sqrt(dx * dx + dy * dy + scalar_t(1e-12)), th = torchprobe_native::fast_tanh(d * inv_cap);
-          acc += p.d_max * th;
-          const scalar_t c = (scalar_t(1) - th * th) / d;
-          fx[t] = c * dx;
-          fy[t] = c * dy;
-        }
-        w.dist[k] = acc;
+        for (int64_t t = 0; t < T; ++t) acc += th_k[k * T + t];
+        w.dist[k] = p.d_max * acc;
       }
-      torchprobe_native::kl_agent<scalar_t>(w.dist.data(), p.logits + sn * K * M, p.phi + sn * M,
-                                            p.log_weights + sn * M, p.weights + sn * M, p.Ssum + sn * K, p.Cbar[sn], K,
-                                            M, w.kl.data(), w.pi.data(), w.qq.data(), w.scratch.data());
+      // the KL and its gradient together where K allows, else the two steps (log-domain q)
+      const bool fused = torchprobe_native::kl_agent_fused_any<scalar_t>(
+          K, w.dist.data(), p.logits + sn * K * M, p.phi + sn * M, p.weights + sn * M, p.Ssum + sn * K, p.Cbar[sn],
+          w.gk.data(), M, w.kl.data(), w.gd.data(), w.pi.data());
+      if (!fused) {
+        torchprobe_native::kl_agent<scalar_t>(w.dist.data(), p.logits + sn * K * M, p.phi + sn * M,
+                                              p.log_weights + sn * M, p.weights + sn * M, p.Ssum + sn * K, p.Cbar[sn],
+                                              K, M, w.kl.data(), w.pi.data(), w.qq.data(), w.scratch.data());
+        torchprobe_native::kl_agent_backward<scalar_t>(w.gk.data(), w.pi.data(), w.qq.data(), p.phi + sn * M,
+                                                       p.weights + sn * M, p.Cbar[sn], K, M, w.gd.data(),
+                                                       w.scratch.data());
+      }
       for (int64_t k = 0; k < K; ++k) {
         f += w.gk[k] * w.kl[k];
         w.info[n] += w.gk[k] != 0 ? w.kl[k] / scalar_t(K) : scalar_t(0);
       }
       w.terms[2] -= w.info[n];
-      torchprobe_native::kl_agent_backward<scalar_t>(w.gk.data(), w.pi.data(), w.qq.data(), p.phi + sn * M,
-                                                     p.weights + sn * M, p.Cbar[sn], K, M, w.gd.data(), w.scratch.data());
       for (int64_t k = 0; k < K; ++k) {
         const scalar_t gdk = w.gd[k];
         if (gdk == 0) continue;
@@ -567,6 +587,17 @@ Inputs prepare(const at::Tensor& state0, const at::Tensor& z0, const at::Tensor&
     TORCH_CHECK(in.lg.numel() == S * N * K * M && in.ph.numel() == S * N * M && in.lw.numel() == S * N * M &&
                     in.Sk.numel() == S * N * K && in.Cb.numel() == S * N,
                 "adam_solve: logits (S, N, K, M), phi and log_weights (S, N, M), Ssum (S, N, K), Cbar (S, N) expected");
+    // the particles padded to a multiple of 16 with weightless ones (log-weight -inf, weight,
+    // phi and logits 0): every sum over the particles is the same, and their loops run in
+    // whole vectors, without a scalar remainder
+    const int64_t Mp = (M + 15) / 16 * 16;
+    if (Mp != M) {
+      in.lg = at::constant_pad_nd(in.lg.reshape({S * N * K, M}), {0, Mp - M}, 0.0).contiguous();
+      in.ph = at::constant_pad_nd(in.ph.reshape({S * N, M}), {0, Mp - M}, 0.0).contiguous();
+      in.lw = at::constant_pad_nd(in.lw.reshape({S * N, M}), {0, Mp - M}, -std::numeric_limits<double>::infinity())
+                  .contiguous();
+      in.M = Mp;
+    }
     in.wts = in.lw.exp().contiguous();  // the particles' weights, once per solve
   }
   in.md = oc(middle); in.tg = oc(tangent); in.sc = oc(screen2); in.ex = oc(extra); in.gd = oc(guarded);
