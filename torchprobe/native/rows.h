@@ -529,11 +529,14 @@ void kl_agent_backward(const scalar_t* g, const scalar_t* pi, const scalar_t* q,
 // Returns false, having written nothing but pi, where M is not a whole number of blocks or
 // the Z_k of a weighted mode is so small (or not finite) that q must be formed in the log
 // domain: the caller then runs the two above.
+// kl_agent_fused's block of particles; the solve pads M to whole blocks
+constexpr int kParticleBlock = 16;
+
 template <int KK, typename scalar_t>
 bool kl_agent_fused(const scalar_t* dist, const scalar_t* s, const scalar_t* c, const scalar_t* w,
                     const scalar_t* S, scalar_t Cbar, const scalar_t* g, int64_t M, scalar_t* kl, scalar_t* grad,
                     scalar_t* pi) {
-  constexpr int kBlock = 16;
+  constexpr int kBlock = kParticleBlock;
   if (M % kBlock != 0) return false;
   scalar_t d[KK];
   for (int k = 0; k < KK; ++k) d[k] = dist[k];

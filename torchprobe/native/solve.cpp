@@ -334,9 +334,9 @@ scalar_t evaluate(const Problem<scalar_t>& p, int64_t row, const scalar_t* z, sc
       if (!any) continue;  // every mode cut off: Info^i = 0, whatever the KL
       const scalar_t* mu = p.means + sn * K * T * 2;
       // behaviour.distance_feature; its derivative (1 - tanh^2(d / d_max)) (ego - mu) / d kept
-      // per mode and step (planar x, y) for the gradient
-      // one loop over the K T entries (the plan's positions repeated per mode in kx, ky), so
-      // that it vectorises without a remainder per mode
+      // per mode and step (planar x, y) for the gradient; one loop over the K T entries (the
+      // plan's positions repeated per mode in kx, ky), so that it vectorises without a
+      // remainder per mode
       const scalar_t inv_cap = scalar_t(1) / p.d_max;
       scalar_t* fx = w.ddx.data();
       scalar_t* fy = w.ddy.data();
@@ -587,10 +587,11 @@ Inputs prepare(const at::Tensor& state0, const at::Tensor& z0, const at::Tensor&
     TORCH_CHECK(in.lg.numel() == S * N * K * M && in.ph.numel() == S * N * M && in.lw.numel() == S * N * M &&
                     in.Sk.numel() == S * N * K && in.Cb.numel() == S * N,
                 "adam_solve: logits (S, N, K, M), phi and log_weights (S, N, M), Ssum (S, N, K), Cbar (S, N) expected");
-    // the particles padded to a multiple of 16 with weightless ones (log-weight -inf, weight,
-    // phi and logits 0): every sum over the particles is the same, and their loops run in
-    // whole vectors, without a scalar remainder
-    const int64_t Mp = (M + 15) / 16 * 16;
+    // the particles padded to whole blocks of kl_agent_fused with weightless ones (log-weight
+    // -inf, weight, phi and logits 0): every sum over the particles is the same, and their
+    // loops run in whole vectors, without a scalar remainder
+    constexpr int64_t block = torchprobe_native::kParticleBlock;
+    const int64_t Mp = (M + block - 1) / block * block;
     if (Mp != M) {
       in.lg = at::constant_pad_nd(in.lg.reshape({S * N * K, M}), {0, Mp - M}, 0.0).contiguous();
       in.ph = at::constant_pad_nd(in.ph.reshape({S * N, M}), {0, Mp - M}, 0.0).contiguous();
