@@ -230,6 +230,7 @@ scalar_t footprint_row(const scalar_t* eb, const scalar_t* middle, const scalar_
   for (int64_t nk = 0; nk < N * K; ++nk) {
     const scalar_t w0 = guarded[nk];
     // most modes are nowhere near the plan: one vectorised pass finds whether any step is
+    // inside the screen
     int64_t near = 0;
 #pragma omp simd reduction(+ : near)
     for (int64_t t = 0; t < T; ++t) {
@@ -518,6 +519,9 @@ void kl_agent_backward(const scalar_t* g, const scalar_t* pi, const scalar_t* q,
   }
 }
 
+// kl_agent_fused's block of particles; the solve pads M to whole blocks
+constexpr int kParticleBlock = 16;
+
 // kl_agent and kl_agent_backward in two passes over the particles for K modes known at
 // compile time: the first forms each particle's softmax over the modes, L_m, and the sums
 // Z_k and sum_m w_m L_m, keeping pi (K, M); the second the gradient's sums over q_km =
@@ -529,9 +533,6 @@ void kl_agent_backward(const scalar_t* g, const scalar_t* pi, const scalar_t* q,
 // Returns false, having written nothing but pi, where M is not a whole number of blocks or
 // the Z_k of a weighted mode is so small (or not finite) that q must be formed in the log
 // domain: the caller then runs the two above.
-// kl_agent_fused's block of particles; the solve pads M to whole blocks
-constexpr int kParticleBlock = 16;
-
 template <int KK, typename scalar_t>
 bool kl_agent_fused(const scalar_t* dist, const scalar_t* s, const scalar_t* c, const scalar_t* w,
                     const scalar_t* S, scalar_t Cbar, const scalar_t* g, int64_t M, scalar_t* kl, scalar_t* grad,
@@ -576,8 +577,8 @@ bool kl_agent_fused(const scalar_t* dist, const scalar_t* s, const scalar_t* c, 
   for (int k = 0; k < KK; ++k) {
     z[k] = 0;
     for (int j = 0; j < kBlock; ++j) z[k] += zb[k][j];
-    skipped[k] = !(z[k] > tiny) && g[k] == 0 && std::isfinite(z[k]);
-    if (!(z[k] > tiny) && !skipped[k]) return false;
+    skipped[k] = !(z[k] > tiny);
+    if (skipped[k] && (g[k] != 0 || !std::isfinite(z[k]))) return false;
     zi[k] = skipped[k] ? scalar_t(0) : scalar_t(1) / z[k];
     gsum += g[k];
   }
