@@ -43,15 +43,30 @@ def mode_speeds(means: Tensor, dt: float) -> Tensor:
     return torch.cat([step[..., :1], step], dim=-1)
 
 
+def mode_distances(means: Tensor, ego_pos: Tensor) -> Tensor:
+    """|μ_k(t) - x^e(t)| per step. means: (B, N, K, T, 2), ego_pos: (B, T, 2) -> (B, N, K, T)"""
+    diff = means - ego_pos[:, None, None]
+    # +tiny keeps the norm's gradient finite at zero separation
+    return torch.sqrt((diff * diff).sum(-1) + 1e-12)
+
+
 def distance_feature(means: Tensor, ego_pos: Tensor, d_max: float) -> Tensor:
     """Σ_t d_sat(|μ_k(t) - x^e(t)|).
 
     means: (B, N, K, T, 2), ego_pos: (B, T, 2) -> (B, N, K)
     """
-    diff = means - ego_pos[:, None, None]
-    # +tiny keeps the norm's gradient finite at zero separation
-    d = torch.sqrt((diff * diff).sum(-1) + 1e-12)
-    return saturate(d, d_max).sum(-1)
+    return saturate(mode_distances(means, ego_pos), d_max).sum(-1)
+
+
+def speed_feature(means: Tensor, ref_speed: Tensor, dt: float) -> Tensor:
+    """-Σ_t |v_k(t) - v̄|. means: (B, N, K, T, 2), ref_speed: (B, N) -> (B, N, K)"""
+    return -(mode_speeds(means, dt) - ref_speed[:, :, None, None]).abs().sum(-1)
+
+
+def lane_feature(means: Tensor, ref_path: Tensor) -> Tensor:
+    """-Σ_t |μ_k(t) - x̄(t)|. means: (B, N, K, T, 2), ref_path: (B, N, T, 2) -> (B, N, K)"""
+    dev = ((means - ref_path[:, :, None]) ** 2).sum(-1)
+    return -torch.sqrt(dev + 1e-12).sum(-1)
 
 
 def reward_features(means: Tensor, ego_pos: Tensor, ref_speed: Tensor, ref_path: Tensor,
@@ -68,11 +83,8 @@ def reward_features(means: Tensor, ego_pos: Tensor, ref_speed: Tensor, ref_path:
     Returns:
         features: (B, N, K, D=3)
     """
-    speed = -(mode_speeds(means, dt) - ref_speed[:, :, None, None]).abs().sum(-1)
-    dist = distance_feature(means, ego_pos, d_max)
-    dev = ((means - ref_path[:, :, None]) ** 2).sum(-1)
-    lane = -torch.sqrt(dev + 1e-12).sum(-1)
-    return torch.stack([speed, dist, lane], dim=-1)
+    return torch.stack([speed_feature(means, ref_speed, dt), distance_feature(means, ego_pos, d_max),
+                        lane_feature(means, ref_path)], dim=-1)
 
 
 def boltzmann_log_likelihood(features: Tensor, particles: Tensor, probs: Tensor, rationality: float) -> Tensor:

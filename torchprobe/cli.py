@@ -160,6 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .evaluation.cli import add_eval_command  # stdlib-only import
 
     add_eval_command(sub)
+    from .behaviour_cli import add_behaviour_command  # stdlib-only import
+
+    add_behaviour_command(sub)
     return parser
 
 

@@ -298,6 +298,34 @@ class DriverConfig(CheckedConfig):
 
 
 @dataclass(frozen=True)
+class UpdateModel(CheckedConfig):
+    """The reward model the belief's update scores the modes with (observations
+    "speed_modes" and "prediction"), where it differs from the planner's
+    (``planner.objective.behaviour``): fitted to recorded updates by
+    ``torchprobe behaviour fit`` (:mod:`torchprobe.runner.behaviour_fit`). The
+    planner's information term and mode probabilities keep the planner's model."""
+
+    rationality: Optional[float] = None  # λ [1/reward]; None: the planner's
+    distance_cap: Optional[float] = None  # [m] d_max; None: the planner's
+    # [-] factors on the speed, distance and lane-keeping features (1: the planner's
+    # features; the distance's is 1 by convention, λ carries the common scale)
+    feature_scales: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+    def check(self, path: str) -> None:
+        for name in ("rationality", "distance_cap"):
+            if getattr(self, name) is not None:
+                _positive(path, name, getattr(self, name))
+        for i, v in enumerate(self.feature_scales):
+            _positive(path, f"feature_scales[{i}]", v)
+
+    def resolve(self, behaviour: "BehaviourConfig") -> tuple[float, float, tuple[float, float, float]]:
+        """(λ, d_max, feature scales), the planner's ``behaviour`` where unset."""
+        lam = behaviour.rationality if self.rationality is None else self.rationality
+        cap = behaviour.distance_cap if self.distance_cap is None else self.distance_cap
+        return float(lam), float(cap), tuple(float(v) for v in self.feature_scales)
+
+
+@dataclass(frozen=True)
 class BeliefConfig(CheckedConfig):
     """Particle belief over φ (DESIGN.md item 9)."""
 
@@ -354,6 +382,9 @@ class BeliefConfig(CheckedConfig):
     # drivers act on: a Boltzmann choice among its candidate accelerations, scored
     # on each agent's observed speed; the model's settings in ``driver``)
     observation: Literal["speed_modes", "driver", "prediction"] = "speed_modes"
+    # the update's own reward model (observations "speed_modes", "prediction"); unset
+    # fields are the planner's
+    update_model: UpdateModel = field(default_factory=UpdateModel)
     driver: DriverConfig = field(default_factory=DriverConfig)
     # λ of observation "driver" [1/reward]: P(a | φ) ∝ exp(λ φᵀ F_a) over the candidates
     driver_rationality: float = 10.0

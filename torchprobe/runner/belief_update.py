@@ -56,15 +56,15 @@ from typing import Optional, Sequence
 import torch
 
 from ..behaviour import boltzmann_log_likelihood, reward_features
-from ..belief import (gaussian_log_pdf_2d, init_belief, observation_log_likelihood, rejuvenate, reweight,
-                      systematic_resample)
+from ..belief import init_belief, rejuvenate, reweight, systematic_resample
 from ..belief_types import init_type_belief, resample_within_types, switch_types
-from ..config import BeliefConfig, ObjectiveConfig
+from ..config import BeliefConfig, ObjectiveConfig, UpdateModel
 from ..observation import KEEP, SceneObservation
 from ..predictors.lanes import interpolate_polyline, project_to_polyline, segments
 from ..types import AgentReference, GaussianMixture, ParticleBelief
 from .driver_likelihood import LaneSnapshot, driver_log_likelihood
 from .leaders import leader_feasible_modes
+from .update_inputs import UpdateInputs, update_inputs, update_log_likelihood
 
 Tensor = torch.Tensor
 
@@ -169,12 +169,15 @@ class DriverEvidence:
 @dataclass
 class BeliefStep:
     """What one update did: log_likelihood (B, N, M) (zeros where not updated),
-    updated (B, N) bool, resampled (B, N) bool, ess (B, N) after reweighting."""
+    updated (B, N) bool, resampled (B, N) bool, ess (B, N) after reweighting, and
+    with ``update_belief(keep_inputs=True)`` the update's parts (None with
+    observation "driver", which scores another model)."""
 
     log_likelihood: Tensor
     updated: Tensor
     resampled: Tensor
     ess: Tensor
+    inputs: Optional[UpdateInputs] = None
 
 
 def executed_ego_path(prev_plan_positions: Tensor, ego_now: Tensor) -> Tensor:
@@ -212,7 +215,8 @@ def belief_observer(cfg: BeliefConfig, horizon: int, dt: float):
 def belief_log_likelihood(belief: ParticleBelief, prediction: GaussianMixture, agents: AgentReference,
                           ego_path: Tensor, observed: Tensor, objective: ObjectiveConfig,
                           mode_log_likelihood: Optional[Tensor] = None,
-                          mode_mask: Optional[Tensor] = None) -> Tensor:
+                          mode_mask: Optional[Tensor] = None, model: Optional[UpdateModel] = None,
+                          inputs: Optional[UpdateInputs] = None) -> Tensor:
     """log Σ_k p̂_k(φ_m) N(observed; μ_k(1), C_k(1)) per particle, (B, N, M).
 
     Args:
@@ -225,26 +229,22 @@ def belief_log_likelihood(belief: ParticleBelief, prediction: GaussianMixture, a
         mode_log_likelihood: (B, N, K) the predictor's own log-likelihood of the
             observation under each previous mode (see ``PredictorOutput``), used
             where ``mode_mask (B, N)`` holds instead of the position Gaussian.
+        model: the update's own reward model (``BeliefConfig.update_model``; None:
+            the objective's).
+        inputs: :func:`update_inputs` of these arguments, if already computed.
     """
-    pred = prediction.sanitized()
-    b = objective.behaviour
-    feats = reward_features(pred.means, ego_path, agents.speed, agents.path, objective.dt, b.distance_cap)
-    log_p_hat = boltzmann_log_likelihood(feats, belief.particles, pred.probs, b.rationality)
-    obs = torch.where(torch.isfinite(observed), observed, torch.zeros_like(observed))
-    if mode_log_likelihood is None:
-        return observation_log_likelihood(log_p_hat, obs, pred.means[:, :, :, 0], pred.covs[:, :, :, 0])
-    log_obs = gaussian_log_pdf_2d(obs[:, :, None], pred.means[:, :, :, 0], pred.covs[:, :, :, 0])  # (B, N, K)
-    use = mode_mask[..., None] & torch.isfinite(mode_log_likelihood)
-    log_obs = torch.where(use, mode_log_likelihood.to(log_obs.dtype), log_obs)
-    return torch.logsumexp(log_p_hat + log_obs[:, :, None, :], dim=-1)
+    if inputs is None:
+        inputs = update_inputs(prediction, agents, ego_path, observed, objective.dt, mode_log_likelihood, mode_mask)
+    lam, cap, scales = (model or UpdateModel()).resolve(objective.behaviour)
+    return update_log_likelihood(inputs, belief.particles, lam, cap, scales)
 
 
 def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: AgentReference, ego_path: Tensor,
                   observed: Tensor, observed_mask: Tensor, cfg: BeliefConfig, objective: ObjectiveConfig,
                   generators: Sequence[torch.Generator], mode_log_likelihood: Optional[Tensor] = None,
                   mode_mask: Optional[Tensor] = None, vehicle_length: float = 5.0,
-                  vehicle_width: float = 2.0,
-                  driver_evidence: Optional[DriverEvidence] = None) -> tuple[ParticleBelief, BeliefStep]:
+                  vehicle_width: float = 2.0, driver_evidence: Optional[DriverEvidence] = None,
+                  keep_inputs: bool = False) -> tuple[ParticleBelief, BeliefStep]:
     """One filter step: the switch transition (``cfg.switch_rate``), reweight by the
     observation model (``cfg.observation``: :func:`driver_log_likelihood` on
     ``driver_evidence``, else :func:`belief_log_likelihood` on
@@ -255,7 +255,9 @@ def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: A
 
     ``observed_mask (B, N)``: agents observed now that were also predicted at the
     last step; the others keep their belief unchanged. ``vehicle_length`` /
-    ``vehicle_width`` [m]: the bodies' size, for the leader gap.
+    ``vehicle_width`` [m]: the bodies' size, for the leader gap. ``keep_inputs``:
+    return the update's parts in the BeliefStep (what ``torchprobe behaviour``
+    records).
     """
     B, N, M, _ = belief.particles.shape
     mask = observed_mask & prediction.mask & torch.isfinite(observed).all(-1)
@@ -265,13 +267,15 @@ def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: A
             raise ValueError("driver_evidence: observation 'driver' needs the last step's road and the speeds now")
         mask = mask & driver_evidence.snapshot.ok.to(mask.device) & torch.isfinite(driver_evidence.speed_now)
     belief = _transition(belief, cfg, generators, mask)
+    inputs = None
     if driver:
         ll = driver_log_likelihood(driver_evidence.snapshot, belief.particles, agents.speed, driver_evidence.speed_now,
                                    cfg.driver, cfg.driver_rationality, cfg.observation_speed_sigma, objective.dt)
     else:
         prediction = update_mode_probs(prediction, cfg, vehicle_length, vehicle_width)
-        ll = belief_log_likelihood(belief, prediction, agents, ego_path, observed, objective, mode_log_likelihood,
-                                   mode_mask)
+        inputs = update_inputs(prediction, agents, ego_path, observed, objective.dt, mode_log_likelihood, mode_mask)
+        ll = belief_log_likelihood(belief, prediction, agents, ego_path, observed, objective, model=cfg.update_model,
+                                   inputs=inputs)
     ll = torch.where(mask[..., None] & torch.isfinite(ll), ll.to(belief.log_weights.dtype), torch.zeros_like(ll))
     post = reweight(belief, ll, mask)
     ess = torch.exp(-torch.logsumexp(2.0 * post.log_weights, dim=-1))
@@ -291,7 +295,8 @@ def update_belief(belief: ParticleBelief, prediction: GaussianMixture, agents: A
         out, resampled = systematic_resample(post, generator=list(generators[:B]), jitter_std=cfg.jitter_std,
                                              threshold=cfg.resample_threshold, mask=mask)
     out = ParticleBelief(_bounded(out.particles, cfg), out.log_weights)
-    return out, BeliefStep(log_likelihood=ll, updated=mask, resampled=resampled, ess=ess)
+    return out, BeliefStep(log_likelihood=ll, updated=mask, resampled=resampled, ess=ess,
+                           inputs=inputs if keep_inputs else None)
 
 
 

@@ -106,6 +106,7 @@ class _Episode:
     agent_defensive: np.ndarray
     threshold: Optional[float] = None  # φ₂ between the drivers' types (None: no types)
     p_def: list = field(default_factory=list)  # P(defensive) (N,) per step
+    updates: list = field(default_factory=list)  # with log_updates: one dict per agent updated per step
     defensive: list = field(default_factory=list)  # the true types (N,) per step
     steps: int = 0
     done: bool = False
@@ -146,6 +147,8 @@ class ClosedLoop:
         env_overrides: scene config fields for every env (``make_env``).
         record: keep the trajectories in each result.
         render: with ``record``, keep an ``rgb_array`` frame per step (for videos).
+        log_updates: keep each belief update's parts with the drivers' true φ
+            (:meth:`update_log`; what ``torchprobe behaviour record`` saves).
         dtype, device: of every tensor in the loop (the envs are numpy float64).
 
     ``loop.mode_probs`` picks the mode probabilities the planner weighs the modes
@@ -159,7 +162,7 @@ class ClosedLoop:
     def __init__(self, scenes: str | Sequence[str], planner_cfg: Optional[PlannerConfig] = None,
                  loop: Optional[LoopConfig] = None, *, predictor: Optional[Predictor] = None, planner: Any = None,
                  env_overrides: Optional[dict] = None, record: bool = True, render: bool = False,
-                 dtype=torch.float32, device="cpu"):
+                 log_updates: bool = False, dtype=torch.float32, device="cpu"):
         if loop is not None and not isinstance(loop, LoopConfig):
             raise ValueError(f"loop: expected a LoopConfig, got {type(loop).__name__}")
         self.loop = loop = loop or LoopConfig()
@@ -180,6 +183,7 @@ class ClosedLoop:
         self.dtype, self.device = dtype, device
         self.record = record
         self.render = bool(render and record)
+        self.log_updates = log_updates
         self.settle_time = loop.settle_time
         self.prefill_history = loop.prefill_history
         self.batch_id = ""
@@ -321,7 +325,10 @@ class ClosedLoop:
         (under the last step's prediction), and record φ̂."""
         tick = time.perf_counter()
         rows = self.rows
-        self.pipeline.update(rows, obs, pred, [ep.generator for ep in eps], vehicle_length=eps[0].vehicle_length)
+        step = self.pipeline.update(rows, obs, pred, [ep.generator for ep in eps], vehicle_length=eps[0].vehicle_length,
+                                    keep_inputs=self.log_updates)
+        if step is not None and step.inputs is not None:
+            self._log_updates(eps, step)
         mean = self.pipeline.belief_mean(rows)
         p_def = None
         if any(ep.threshold is not None for ep in eps):  # scenes whose drivers have types
@@ -336,6 +343,24 @@ class ClosedLoop:
                 ep.extra["particles"].append(rows.belief.particles[i].detach().cpu().numpy())
                 ep.extra["log_weights"].append(rows.belief.log_weights[i].detach().cpu().numpy())
         self._lap("belief_s", tick)
+
+    @staticmethod
+    def _log_updates(eps: list, step) -> None:
+        """Keep the parts of this step's update of every agent it updated, with its true φ."""
+        parts = {k: getattr(step.inputs, k).detach().cpu().numpy()
+                 for k in ("distances", "speed", "lane", "log_probs", "log_obs")}
+        updated = step.updated.detach().cpu().numpy()
+        for i, ep in enumerate(eps):
+            for j in np.flatnonzero(updated[i, : ep.num_agents]):
+                ep.updates.append(dict({k: v[i, j] for k, v in parts.items()}, step=ep.steps, agent=int(j),
+                                       phi=np.asarray(ep.agent_phi[j], dtype=np.float64),
+                                       defensive=bool(ep.defensive[-1][j])))
+
+    def update_log(self) -> list[list[dict]]:
+        """Per episode (in the order of the seeds), the updates kept with ``log_updates``:
+        one dict per (step, agent) with the :class:`~.update_inputs.UpdateInputs` fields
+        (distances (K, T), the others (K,)), step, agent, phi (3,) and defensive."""
+        return [list(ep.updates) for ep in self.episodes]
 
     def _plan(self, eps: list, obs, mixture) -> tuple[PlanStep, torch.Tensor]:
         """The references (gap candidates or route speeds) and the candidates'

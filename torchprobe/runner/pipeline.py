@@ -33,8 +33,8 @@ from ..observation import SceneObservation
 from ..planner import PlanResult, braking_plan, shift_controls
 from ..predictors import Predictor, PredictorOutput
 from ..types import AgentReference, EgoState, GaussianMixture
-from .belief_update import (DriverEvidence, agent_reference, belief_mode_probs, belief_observer, executed_ego_path,
-                            initial_belief, intended_ego_path, update_belief)
+from .belief_update import (BeliefStep, DriverEvidence, agent_reference, belief_mode_probs, belief_observer,
+                            executed_ego_path, initial_belief, intended_ego_path, update_belief)
 from .driver_likelihood import LaneSnapshot, lane_snapshot
 from .driver_modes import driver_mode_probs
 
@@ -205,16 +205,18 @@ class PlanningPipeline:
 
     def update(self, rows: RowState, obs: SceneObservation, pred: Prediction, generators: Sequence[torch.Generator],
                *, vehicle_length: float = 5.0, vehicle_width: float = 2.0,
-               exclude: Optional[Tensor] = None) -> None:
+               exclude: Optional[Tensor] = None, keep_inputs: bool = False) -> Optional[BeliefStep]:
         """Bayes-update ``rows.belief`` with where each agent went since the last
         step (under the last step's prediction; nothing on the first step), then
         advance the predictors' states to ``pred``'s.
 
         ``exclude (B, N)``: slots not to update (a vehicle new to its slot was
         not predicted there). ``vehicle_length`` / ``vehicle_width`` [m]: the
-        bodies' size, for the leader gap.
+        bodies' size, for the leader gap. Returns what the update did (None on a
+        step without one), its parts too with ``keep_inputs``.
         """
         driver = self.belief_cfg.observation == "driver"
+        step = None
         if rows.prev_pred is not None and (not driver or rows.prev_snapshot is not None):
             seen = obs.agent_mask & obs.history_mask[:, :, -1]
             if exclude is not None:
@@ -222,16 +224,17 @@ class PlanningPipeline:
             path = executed_ego_path(rows.prev_path, obs.ego[:, :2])
             before = rows.prev_pred if self.observer is None else rows.prev_obs_pred
             evidence = DriverEvidence(rows.prev_snapshot, obs.current[..., 3]) if driver else None
-            rows.belief, _ = update_belief(rows.belief, before, rows.prev_agents, path, obs.current[..., :2], seen,
+            rows.belief, step = update_belief(rows.belief, before, rows.prev_agents, path, obs.current[..., :2], seen,
                                            self.belief_cfg, self.objective, generators,
                                            pred.seen_by.mode_log_likelihood, pred.seen_by.mode_log_likelihood_mask,
                                            vehicle_length=vehicle_length, vehicle_width=vehicle_width,
-                                           driver_evidence=evidence)
+                                           driver_evidence=evidence, keep_inputs=keep_inputs)
         if driver:
             rows.prev_snapshot = lane_snapshot(obs)
         rows.pred_state = pred.out.state
         if self.observer is not None:
             rows.obs_state, rows.prev_obs_pred = pred.seen_by.state, pred.seen_by.mixture
+        return step
 
     @staticmethod
     def belief_mean(rows: RowState) -> Tensor:
