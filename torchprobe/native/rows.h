@@ -321,7 +321,7 @@ scalar_t soft_barrier_row(const scalar_t* ego, int64_t ego_stride, const scalar_
   const bool on_plan = risk_pos == nullptr;
   const int64_t NK = N * K, NKT = NK * T;
   thread_local std::vector<scalar_t> buf;
-  buf.resize(8 * NKT + 4 * T);
+  buf.resize(9 * NKT + 4 * T);
   scalar_t* ex = buf.data();
   scalar_t* ey = ex + NKT;
   scalar_t* pe = ey + NKT;  // p_k per entry
@@ -332,6 +332,7 @@ scalar_t soft_barrier_row(const scalar_t* ego, int64_t ego_stride, const scalar_
   scalar_t* rx = on_plan ? ex : gy + NKT;
   scalar_t* ry = on_plan ? ey : gy + 2 * NKT;
   scalar_t* step = gy + 3 * NKT;  // (4, T): the plan's x, y, then the risk positions' x, y
+  scalar_t* zq = step + 4 * T;  // -beta q per entry, between the two passes
   for (int64_t t = 0; t < T; ++t) {
     step[t] = ego[t * ego_stride];
     step[T + t] = ego[t * ego_stride + 1];
@@ -358,8 +359,10 @@ scalar_t soft_barrier_row(const scalar_t* ego, int64_t ego_stride, const scalar_
   }
   const scalar_t one = 1, zero = 0, half = 0.5, cap = 20;
   const scalar_t la = on_plan ? L * alpha : zero;  // dr/dp = -alpha p e d / W only where the risk is on the plan
-  scalar_t acc = 0;
-#pragma omp simd reduction(+ : acc)
+  // Two passes, each with a shorter chain of dependent operations than the two together
+  // (sqrt, exp, then exp, log): more of the loop's iterations fit in the CPU's window.
+  // The first: the risk, q and the gradient's direction d q / d p (into gx, gy).
+#pragma omp simd
   for (int64_t e = 0; e < NKT; ++e) {
     const scalar_t mx = means[e * 2], my = means[e * 2 + 1];
     const scalar_t dx = ex[e] - mx, dy = ey[e] - my;
@@ -373,18 +376,26 @@ scalar_t soft_barrier_row(const scalar_t* ego, int64_t ego_stride, const scalar_
     const scalar_t eW = fast_exp(-alpha * W);
     const scalar_t r = pe[e] * (one + eW);
     risk[e] = r;
-    const scalar_t q = m - L * r, z = -beta * q;
+    zq[e] = -beta * (m - L * r);
+    // d|d|_P/dp = P d / |d|_P (0 at the kink); dr/dp where the risk is on the plan
+    const scalar_t inv_m = m > zero ? one / m : zero;
+    const scalar_t kk = la * pe[e] * eW * (W > zero ? one / W : zero);
+    gx[e] = Pdx * inv_m + kk * dx;
+    gy[e] = Pdy * inv_m + kk * dy;
+  }
+  // The second: softplus(-beta q) and its slope, d softplus(-beta q) / dq = -beta sigmoid(-beta q).
+  scalar_t acc = 0;
+#pragma omp simd reduction(+ : acc)
+  for (int64_t e = 0; e < NKT; ++e) {
+    const scalar_t z = zq[e];
     const scalar_t ez = fast_exp(z);
     const bool big = z > cap;
     const scalar_t sp = big ? z : fast_log(one + ez);
-    // d softplus(-beta q) / dq = -beta sigmoid(-beta q); d|d|_P/dp = P d / |d|_P (0 at the kink)
     const scalar_t sg = big ? -beta : -beta * ez / (one + ez);
-    const scalar_t inv_m = m > zero ? one / m : zero;
-    const scalar_t kk = la * pe[e] * eW * (W > zero ? one / W : zero);
     const bool live = lv[e] > zero;
     acc += live ? sp : zero;
-    gx[e] = live ? sg * (Pdx * inv_m + kk * dx) : zero;
-    gy[e] = live ? sg * (Pdy * inv_m + kk * dy) : zero;
+    gx[e] = live ? sg * gx[e] : zero;
+    gy[e] = live ? sg * gy[e] : zero;
   }
   scalar_t* sx = step;  // the gradient summed over the modes, per step (reuses the plan's rows)
   scalar_t* sy = step + T;
