@@ -16,6 +16,8 @@ import argparse
 import json
 import sys
 
+from .cli import step_errors
+
 DESCRIPTION = ("Record what the belief's update scores in closed loop, with the drivers' true φ, and fit the "
                "update's reward model (rationality λ, distance cap, feature scales) to it by maximum likelihood.")
 _PARAMETERS = ("rationality", "distance_cap", "speed_scale", "lane_scale")  # behaviour_fit.PARAMETERS
@@ -60,21 +62,7 @@ def add_behaviour_command(sub) -> argparse.ArgumentParser:
     return top
 
 
-def _user_errors(fn):
-    """A bad file or value (ValueError) is one line and exit code 2 (raised with --debug)."""
-
-    def run(args) -> int:
-        try:
-            return fn(args)
-        except ValueError as e:
-            if getattr(args, "debug", False):
-                raise
-            print(f"torchprobe behaviour {args.behaviour_command}: error: {' '.join(str(e).split())}",
-                  file=sys.stderr)
-            return 2
-
-    run.__name__ = run.__qualname__ = fn.__name__
-    return run
+_user_errors = step_errors("behaviour", "behaviour_command")
 
 
 @_user_errors

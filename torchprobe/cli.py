@@ -123,6 +123,30 @@ def _os_error_message(e: OSError) -> str:
     return text
 
 
+def step_errors(group: str, step_attr: str):
+    """A decorator for the steps of a command group (``torchprobe GROUP STEP``): a
+    ValueError (a file or value that does not fit) is one line ``torchprobe GROUP STEP:
+    error: ...`` on stderr and exit code 2, from any entry point; with ``--debug`` it is
+    raised. An ``OSError`` is reported the same way by :func:`dispatch`."""
+
+    def wrap(fn):
+        def run(args) -> int:
+            try:
+                return fn(args)
+            except ValueError as e:
+                if getattr(args, "debug", False):
+                    raise
+                print(f"torchprobe {group} {getattr(args, step_attr, '')}: error: {' '.join(str(e).split())}",
+                      file=sys.stderr)
+                return 2
+
+        run.__name__ = run.__qualname__ = fn.__name__
+        run.__doc__ = fn.__doc__
+        return run
+
+    return wrap
+
+
 def _lazy(module: str, name: str):
     """A command ``func`` that imports ``module`` (relative to this package) only
     when the command runs, and calls its function ``name`` with the arguments."""

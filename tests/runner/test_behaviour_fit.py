@@ -193,6 +193,9 @@ def test_record_checks_and_round_trip(tmp_path):
     np.savez(tmp_path / "other.npz", x=np.zeros(3))
     with pytest.raises(ValueError, match="not an update recording"):
         UpdateRecord.load(tmp_path / "other.npz")
+    (tmp_path / "text.npz").write_text("not an archive")
+    with pytest.raises(ValueError, match="not a readable .npz"):
+        UpdateRecord.load(tmp_path / "text.npz")
     with pytest.raises(ValueError, match="val_fraction"):
         rec.split(1.0)
 

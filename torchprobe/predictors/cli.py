@@ -26,30 +26,13 @@ from typing import Optional
 
 from ..cli import PREDICTORS_DESCRIPTION as _DESCRIPTION
 from ..cli import PREDICTORS_EPILOG as _EPILOG
-from ..cli import add_predictor_commands, add_predictor_steps
+from ..cli import add_predictor_commands, add_predictor_steps, step_errors
 
 __all__ = ["add_predictor_commands", "main"]
 
 
-def _user_errors(fn):
-    """Report a bad file or value (ValueError: a recording or checkpoint that does not
-    fit, a bad size) as one line and exit code 2, from either entry point (with
-    ``--debug``: raised). An ``OSError`` (a path that cannot be read or written) is
-    reported the same way by :func:`torchprobe.cli.dispatch`."""
-
-    def run(args) -> int:
-        try:
-            return fn(args)
-        except ValueError as e:
-            if getattr(args, "debug", False):
-                raise
-            print(f"torchprobe predictors {args.predictors_command}: error: {' '.join(str(e).split())}",
-                  file=sys.stderr)
-            return 2
-
-    run.__name__ = run.__qualname__ = fn.__name__
-    run.__doc__ = fn.__doc__
-    return run
+#: a bad recording or checkpoint, or a bad size: one line and exit code 2 (raised with --debug)
+_user_errors = step_errors("predictors", "predictors_command")
 
 
 @_user_errors

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -131,7 +132,13 @@ class UpdateRecord:
     @classmethod
     def load(cls, path: str | Path) -> "UpdateRecord":
         """Read a file :meth:`save` wrote; ValueError for anything else."""
-        with np.load(path, allow_pickle=False) as z:
+        try:
+            z = np.load(path, allow_pickle=False)
+        except (ValueError, EOFError, zipfile.BadZipFile) as e:
+            raise ValueError(f"{path}: not a readable .npz ({type(e).__name__}: {e})") from None
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise ValueError(f"{path}: not an update recording (a single array, not an .npz)")
+        with z:
             if "format" not in z.files or str(z["format"]) != FORMAT:
                 raise ValueError(f"{path}: not an update recording (expected format {FORMAT!r})")
             if int(z["version"]) != VERSION:
