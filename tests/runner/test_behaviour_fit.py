@@ -122,6 +122,8 @@ def test_fit_rejects_unknown_parameters():
     rec = _synthetic(200, ModelParams(0.5, 8.0))
     with pytest.raises(ValueError, match="free"):
         fit(rec, ModelParams(0.2, 20.0), free=("rationality", "lambda"))
+    with pytest.raises(ValueError, match="distance_cap"):
+        ModelParams(0.2, 0.0)
 
 
 def test_likelihood_gradcheck_in_every_parameter():

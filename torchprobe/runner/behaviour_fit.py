@@ -194,6 +194,11 @@ class ModelParams:
     speed_scale: float = 1.0
     lane_scale: float = 1.0
 
+    def __post_init__(self) -> None:
+        for name, value in dataclasses.asdict(self).items():
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"ModelParams.{name}: expected a positive finite value, got {value}")
+
     @classmethod
     def of(cls, behaviour: BehaviourConfig, belief: Optional[BeliefConfig] = None) -> "ModelParams":
         """What the filter uses with these configs (``belief.update_model`` over ``behaviour``)."""
@@ -265,7 +270,7 @@ def fit(record: UpdateRecord, start: ModelParams, free: Sequence[str] = PARAMETE
 
     opt.step(closure)
     fitted = ModelParams(**{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in values().items()})
-    state = opt.state[opt._params[0]]
+    state = opt.state[next(iter(logs.values()))]
     edge = tuple(k for k in free if not lo + 1e-6 < float(logs[k].detach()) < hi - 1e-6)
     return FitResult(params=fitted, start=start, train_ll=mean_log_likelihood(record, fitted),
                      start_train_ll=mean_log_likelihood(record, start), iterations=int(state.get("n_iter", 0)),
@@ -291,8 +296,8 @@ def type_scores(record: UpdateRecord, params: ModelParams, type_means: Sequence[
                                     (params.speed_scale, 1.0, params.lane_scale))[:, 0, 0].numpy()
               for m in type_means]
     llr = ll[1] - ll[0]
-    key = record.episode * 1000 + record.agent
-    drivers, inverse = np.unique(key, return_inverse=True)
+    drivers, inverse = np.unique(np.stack([record.episode, record.agent], 1), axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
     total = np.bincount(inverse, weights=llr, minlength=len(drivers))
     last = np.zeros(len(drivers), dtype=np.int64)
     np.maximum.at(last, inverse, np.arange(S))
