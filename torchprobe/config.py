@@ -419,6 +419,9 @@ class BeliefConfig(CheckedConfig):
         if self.leader_gap is not None:
             _non_negative(path, "leader_gap", self.leader_gap)
         _positive(path, "driver_rationality", self.driver_rationality)
+        if self.observation == "driver" and self.update_model != UpdateModel():
+            raise ConfigError(f"{path}.update_model: observation 'driver' scores the drivers' own model, which "
+                              f"update_model does not change; got {self.update_model}")
         if not 0.0 <= self.driver_prediction_share <= 1.0:
             raise ConfigError(f"{path}.driver_prediction_share: expected a value in [0, 1], "
                               f"got {self.driver_prediction_share}")

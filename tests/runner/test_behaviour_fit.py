@@ -70,6 +70,8 @@ def test_update_model_rejects_bad_values():
         UpdateModel(rationality=0.0)
     with pytest.raises(ConfigError, match=r"feature_scales\[2\]"):
         UpdateModel(feature_scales=(1.0, 1.0, -1.0))
+    with pytest.raises(ConfigError, match="update_model"):  # the drivers' model has nothing it would change
+        BeliefConfig(observation="driver", prior="types", update_model=UpdateModel(rationality=0.5))
 
 
 def _synthetic(S: int, theta: ModelParams, seed: int = 0, K: int = 4, T: int = 10) -> UpdateRecord:

@@ -224,11 +224,12 @@ class PlanningPipeline:
             path = executed_ego_path(rows.prev_path, obs.ego[:, :2])
             before = rows.prev_pred if self.observer is None else rows.prev_obs_pred
             evidence = DriverEvidence(rows.prev_snapshot, obs.current[..., 3]) if driver else None
-            rows.belief, step = update_belief(rows.belief, before, rows.prev_agents, path, obs.current[..., :2], seen,
-                                           self.belief_cfg, self.objective, generators,
-                                           pred.seen_by.mode_log_likelihood, pred.seen_by.mode_log_likelihood_mask,
-                                           vehicle_length=vehicle_length, vehicle_width=vehicle_width,
-                                           driver_evidence=evidence, keep_inputs=keep_inputs)
+            rows.belief, step = update_belief(rows.belief, before, rows.prev_agents, path, obs.current[..., :2],
+                                              seen, self.belief_cfg, self.objective, generators,
+                                              pred.seen_by.mode_log_likelihood,
+                                              pred.seen_by.mode_log_likelihood_mask, vehicle_length=vehicle_length,
+                                              vehicle_width=vehicle_width, driver_evidence=evidence,
+                                              keep_inputs=keep_inputs)
         if driver:
             rows.prev_snapshot = lane_snapshot(obs)
         rows.pred_state = pred.out.state
