@@ -20,13 +20,17 @@ from .cli import step_errors
 
 DESCRIPTION = ("Record what the belief's update scores in closed loop, with the drivers' true φ, and fit the "
                "update's reward model (rationality λ, distance cap, feature scales) to it by maximum likelihood.")
+EPILOG = """examples (about 2 minutes on one core):
+  torchprobe behaviour record --preset configs/eval_lane_change.yaml --set episodes=100 \\
+      --out runs/behaviour/updates.npz
+  torchprobe behaviour fit --data runs/behaviour/updates.npz --out runs/behaviour/fit.json"""
 _PARAMETERS = ("rationality", "distance_cap", "speed_scale", "lane_scale")  # behaviour_fit.PARAMETERS
 
 
 def add_behaviour_command(sub) -> argparse.ArgumentParser:
     """Add ``behaviour {record, fit}`` to an argparse ``add_subparsers()`` object."""
     top = sub.add_parser("behaviour", help="record belief updates and fit the belief's reward model to them",
-                         description=DESCRIPTION, epilog=__doc__.split("\n\n")[1],
+                         description=DESCRIPTION, epilog=EPILOG,
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     top.set_defaults(func=lambda args: (top.print_help(), 2)[1])
     steps = top.add_subparsers(dest="behaviour_command", metavar="STEP")
