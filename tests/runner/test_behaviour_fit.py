@@ -120,6 +120,13 @@ def test_fit_recovers_the_parameters_that_generated_the_data():
     assert held.distance_cap == 20.0 and held.speed_scale == 1.0
 
 
+def test_cli_lists_the_parameters_the_fit_frees():
+    from torchprobe.behaviour_cli import _PARAMETERS  # a copy, so that --help imports no torch
+    from torchprobe.runner.behaviour_fit import PARAMETERS
+
+    assert _PARAMETERS == PARAMETERS
+
+
 def test_fit_rejects_unknown_parameters():
     rec = _synthetic(200, ModelParams(0.5, 8.0))
     with pytest.raises(ValueError, match="free"):

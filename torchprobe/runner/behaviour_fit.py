@@ -205,6 +205,11 @@ class ModelParams:
         lam, cap, (s1, _, s3) = (belief or BeliefConfig()).update_model.resolve(behaviour)
         return cls(lam, cap, s1, s3)
 
+    def log_likelihood(self, inputs: UpdateInputs, particles: torch.Tensor) -> torch.Tensor:
+        """:func:`update_log_likelihood` under these parameters, (S, 1, M)."""
+        return update_log_likelihood(inputs, particles, self.rationality, self.distance_cap,
+                                     (self.speed_scale, 1.0, self.lane_scale))
+
     def set_lines(self) -> list[str]:
         """The ``--set`` overrides that make ``torchprobe eval`` / ``run`` use this model in the update."""
         m = "loop.belief.update_model"
@@ -212,18 +217,11 @@ class ModelParams:
                 f"{m}.feature_scales=[{self.speed_scale:.4g},1,{self.lane_scale:.4g}]"]
 
 
-def _log_likelihood(inputs: UpdateInputs, phi: torch.Tensor, lam, cap, s1, s3) -> torch.Tensor:
-    """(S,) log-likelihood of each update under the true φ."""
-    return update_log_likelihood(inputs, phi, lam, cap, (s1, 1.0, s3))[:, 0, 0]
-
-
 def mean_log_likelihood(record: UpdateRecord, params: ModelParams) -> float:
     """The mean log-likelihood per update [nats] of ``record`` under ``params``, true φ."""
     inputs, phi = record.inputs()
     with torch.no_grad():
-        ll = _log_likelihood(inputs, phi, params.rationality, params.distance_cap, params.speed_scale,
-                             params.lane_scale)
-    return float(ll.mean())
+        return float(params.log_likelihood(inputs, phi).mean())
 
 
 @dataclass(frozen=True)
@@ -263,8 +261,8 @@ def fit(record: UpdateRecord, start: ModelParams, free: Sequence[str] = PARAMETE
     def closure():
         opt.zero_grad()
         v = values()
-        loss = -_log_likelihood(inputs, phi, v["rationality"], v["distance_cap"], v["speed_scale"],
-                                v["lane_scale"]).mean()
+        loss = -update_log_likelihood(inputs, phi, v["rationality"], v["distance_cap"],
+                                      (v["speed_scale"], 1.0, v["lane_scale"])).mean()
         loss.backward()
         return loss
 
@@ -291,9 +289,7 @@ def type_scores(record: UpdateRecord, params: ModelParams, type_means: Sequence[
     inputs, _ = record.inputs()
     S = len(record)
     with torch.no_grad():
-        ll = [update_log_likelihood(inputs, torch.tensor(m, dtype=torch.float64).expand(S, 1, 1, 3),
-                                    params.rationality, params.distance_cap,
-                                    (params.speed_scale, 1.0, params.lane_scale))[:, 0, 0].numpy()
+        ll = [params.log_likelihood(inputs, torch.tensor(m, dtype=torch.float64).expand(S, 1, 1, 3))[:, 0, 0].numpy()
               for m in type_means]
     llr = ll[1] - ll[0]
     drivers, inverse = np.unique(np.stack([record.episode, record.agent], 1), axis=0, return_inverse=True)
