@@ -89,16 +89,58 @@ def test_stock_config_keeps_an_envs_own_continuous_action():
     own = stock_config("intersection-v1")["action"]
     assert own["type"] == "ContinuousAction" and own["dynamical"] is True
     assert stock_config("intersection-v1", dynamical=False)["action"]["dynamical"] is False
+    # two-way and u-turn observe a time-to-collision grid over a discrete-action ego's target speeds
+    assert stock_config("u-turn-v0")["observation"] == {"type": "Kinematics"}
+    assert "observation" not in stock_config("highway-v0")
     cfg = stock_config("roundabout-v0", duration=5)
     assert (cfg["policy_frequency"], cfg["simulation_frequency"], cfg["duration"]) == (10, 20, 5)
 
 
-@pytest.mark.parametrize("env_id", ["roundabout-v0", "roundabout-v1", "merge-v0"])
+@pytest.mark.parametrize("env_id", ["roundabout-v0", "roundabout-v1", "merge-v0", "merge-generic-v0", "merge-generic-v1",
+                                    "roundabout-generic-v0", "roundabout-generic-v1", "two-way-v0", "u-turn-v1"])
 def test_fixed_reward_envs_run_with_continuous_actions(env_id):
     env = _env(env_id)  # the stock classes raise inside reset() already
     for _ in range(3):
         _, reward, *_ = env.step(np.array([0.0, 0.0], dtype=np.float32))
         assert math.isfinite(reward)
+    env.close()
+
+
+def test_two_way_speed_reward_is_the_speed_over_the_discrete_target_speeds():
+    env = _env("two-way-v0")
+    ego = env.unwrapped.vehicle
+    for speed, expected in [(20.0, 0.0), (25.0, 0.5), (30.0, 1.0), (35.0, 1.0), (10.0, 0.0)]:
+        ego.speed = speed
+        assert env.unwrapped._rewards(None)["high_speed_reward"] == pytest.approx(expected)
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ["parking-parked-v0", "parking-ActionRepeat-v0", "lane-keeping-v0"])
+def test_classes_without_a_config_or_render_mode_argument_are_configured(env_id):
+    """Their constructors take no ``config`` (the parkings) or no ``render_mode`` (lane
+    keeping): made without it, configured, and the controller drives them."""
+    env = make_stock_env(env_id, render_mode="rgb_array")
+    assert env.unwrapped.config["policy_frequency"] == 10
+    assert env.unwrapped.config["action"]["type"] == "ContinuousAction"
+    env.reset(seed=0)
+    ctrl = ProbingController(FAST, num_agents=2)
+    for _ in range(3):
+        action = ctrl.act(env)
+        assert action.shape == env.action_space.shape and np.all(np.isfinite(action))
+        env.step(action)
+    assert ctrl.last_fallback is None
+    assert env.render().ndim == 3
+    env.close()
+
+
+def test_a_multi_agent_env_is_refused_unless_it_controls_one_vehicle():
+    with pytest.raises(ValueError, match="intersection-multi-agent-v2 controls 2 vehicles.*controlled_vehicles=1"):
+        make_stock_env("intersection-multi-agent-v2")
+    env = _env("intersection-multi-agent-v2", controlled_vehicles=1)
+    ctrl = ProbingController(FAST, num_agents=2)
+    for _ in range(3):
+        env.step(ctrl.act(env))
+    assert len(env.unwrapped.controlled_vehicles) == 1 and ctrl.last_fallback is None
     env.close()
 
 

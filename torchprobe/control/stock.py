@@ -10,13 +10,14 @@ and steering ±60°; see :mod:`.controller` for what the dynamical bicycle means
 for the action mapping), any other gets ``{"type": "ContinuousAction"}``
 (acceleration ±5 m/s², steering ±45°, kinematic).
 
-``roundabout-v0`` / ``-v1`` and ``merge-v0`` / ``-v1`` cannot run with continuous
+``roundabout-v0`` / ``-v1`` and ``merge-v0`` / ``-v1`` (and ``merge-generic-v0`` / ``-v1``) cannot run with continuous
 actions as they are: their reward tests ``action in [0, 2]`` (a discrete lane
 change), which raises on an array already inside ``reset()`` (``gymnasium.make``
 itself fails). :class:`ContinuousRewardMixin` gives them a reward that works:
 the same terms, the lane-change term 0 (a continuous action is no discrete lane
 change). The fixed classes are registered as ``torchprobe/roundabout-v0``,
-``torchprobe/roundabout-v1``, ``torchprobe/merge-v0`` and ``torchprobe/merge-v1``;
+``torchprobe/roundabout-v1``, ``torchprobe/merge-v0``, ``torchprobe/merge-v1`` and the
+two generic merges;
 :func:`make_stock_env` picks them for the stock ids. The roundabout's also
 carries ``"destination": "nxs"`` in its config: the exit the stock env plans the
 ego's route to (its ``plan_route_to("nxs")`` is skipped for a continuous-action
@@ -29,13 +30,18 @@ Example:
 from __future__ import annotations
 
 import importlib
+import inspect
 import warnings
 from typing import Any, Optional
 
 import gymnasium
 import numpy as np
-from highway_env.envs.merge_env import ConnectedLaneMergeEnv, MergeEnv
-from highway_env.envs.roundabout_env import ConnectedLaneRoundaboutEnv, RoundaboutEnv
+from highway_env.envs.merge_env import ConnectedLaneMergeEnv, ConnectedLaneMergeGenericEnv, MergeEnv, MergeGenericEnv
+from highway_env import utils
+from highway_env.envs.roundabout_env import (ConnectedLaneRoundaboutEnv, ConnectedLaneRoundaboutGenericEnv,
+                                             RoundaboutEnv, RoundaboutGenericEnv)
+from highway_env.envs.two_way_env import TwoWayEnv
+from highway_env.vehicle.controller import MDPVehicle
 
 #: The stock ids whose reward raises with continuous actions -> the fixed ids registered here.
 FIXED_IDS = {
@@ -43,12 +49,22 @@ FIXED_IDS = {
     "roundabout-v1": "torchprobe/roundabout-v1",
     "merge-v0": "torchprobe/merge-v0",
     "merge-v1": "torchprobe/merge-v1",
+    "merge-generic-v0": "torchprobe/merge-generic-v0",
+    "merge-generic-v1": "torchprobe/merge-generic-v1",
+    "roundabout-generic-v0": "torchprobe/roundabout-generic-v0",
+    "roundabout-generic-v1": "torchprobe/roundabout-generic-v1",
+    "two-way-v0": "torchprobe/two-way-v0",
 }
 _ENTRIES = {
     "torchprobe/roundabout-v0": "torchprobe.control.stock:ContinuousRoundaboutEnv",
     "torchprobe/roundabout-v1": "torchprobe.control.stock:ContinuousConnectedLaneRoundaboutEnv",
     "torchprobe/merge-v0": "torchprobe.control.stock:ContinuousMergeEnv",
     "torchprobe/merge-v1": "torchprobe.control.stock:ContinuousConnectedLaneMergeEnv",
+    "torchprobe/merge-generic-v0": "torchprobe.control.stock:ContinuousMergeGenericEnv",
+    "torchprobe/merge-generic-v1": "torchprobe.control.stock:ContinuousConnectedLaneMergeGenericEnv",
+    "torchprobe/roundabout-generic-v0": "torchprobe.control.stock:ContinuousRoundaboutGenericEnv",
+    "torchprobe/roundabout-generic-v1": "torchprobe.control.stock:ContinuousConnectedLaneRoundaboutGenericEnv",
+    "torchprobe/two-way-v0": "torchprobe.control.stock:ContinuousTwoWayEnv",
 }
 
 #: 10 Hz control, 20 Hz simulation: one env.step = 2 sub-steps of 0.05 s = the planner's dt.
@@ -94,6 +110,48 @@ class ContinuousConnectedLaneMergeEnv(ContinuousRewardMixin, ConnectedLaneMergeE
     """``merge-v1`` with a reward that works under continuous actions."""
 
 
+class ContinuousRoundaboutGenericEnv(ContinuousRewardMixin, RoundaboutGenericEnv):
+    """``roundabout-generic-v0`` with the same fixes as ``roundabout-v0``."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config["destination"] = "nxs"
+        return config
+
+
+class ContinuousConnectedLaneRoundaboutGenericEnv(ContinuousRewardMixin, ConnectedLaneRoundaboutGenericEnv):
+    """``roundabout-generic-v1`` with the same fixes."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config["destination"] = "nxs"
+        return config
+
+
+class ContinuousTwoWayEnv(TwoWayEnv):
+    """``two-way-v0`` with a reward that works under continuous actions: its speed term
+    reads a discrete-action vehicle's speed index, here the speed mapped linearly over
+    the same target speeds (0 at the lowest, 1 at the highest), and its lane term the
+    lane the ego is in instead of the one it targets."""
+
+    def _rewards(self, action) -> dict[str, float]:
+        neighbours = self.road.network.all_side_lanes(self.vehicle.lane_index)
+        speeds = MDPVehicle.DEFAULT_TARGET_SPEEDS
+        scaled = utils.lmap(self.vehicle.speed, [speeds[0], speeds[-1]], [0, 1])
+        return {"high_speed_reward": float(np.clip(scaled, 0, 1)),
+                "left_lane_reward": (len(neighbours) - 1 - self.vehicle.lane_index[2]) / max(len(neighbours) - 1, 1)}
+
+
+class ContinuousMergeGenericEnv(ContinuousRewardMixin, MergeGenericEnv):
+    """``merge-generic-v0`` with a reward that works under continuous actions."""
+
+
+class ContinuousConnectedLaneMergeGenericEnv(ContinuousRewardMixin, ConnectedLaneMergeGenericEnv):
+    """``merge-generic-v1`` with a reward that works under continuous actions."""
+
+
 def register_stock_envs() -> list[str]:
     """Register the fixed ids not registered yet; returns the ids it added."""
     added = []
@@ -109,15 +167,24 @@ def resolve_id(env_id: str) -> str:
     return FIXED_IDS.get(env_id, env_id)
 
 
-def default_action_config(env_id: str) -> dict:
-    """The env class's own default ``"action"`` config (without making the env)."""
+def env_class(env_id: str) -> type:
+    """The class ``gymnasium.make`` would build for a stock id (without making the env)."""
     entry = gymnasium.spec(resolve_id(env_id)).entry_point
     if callable(entry):
-        cls = entry
-    else:
-        module, name = str(entry).split(":")
-        cls = getattr(importlib.import_module(module), name)
-    return dict(cls.default_config().get("action", {}))
+        return entry
+    module, name = str(entry).split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def default_action_config(env_id: str) -> dict:
+    """The env class's own default ``"action"`` config (without making the env)."""
+    return dict(env_class(env_id).default_config().get("action", {}))
+
+
+def _takes(cls: type, name: str) -> bool:
+    """Whether ``cls(...)`` accepts keyword ``name``."""
+    params = inspect.signature(cls.__init__).parameters
+    return name in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
 
 
 def stock_config(env_id: str, dynamical: Optional[bool] = None, **overrides: Any) -> dict:
@@ -135,6 +202,10 @@ def stock_config(env_id: str, dynamical: Optional[bool] = None, **overrides: Any
     if dynamical is not None:
         action["dynamical"] = bool(dynamical)
     config: dict = {**CONTROL_FREQUENCIES, "action": action}
+    if env_class(env_id).default_config().get("observation", {}).get("type") == "TimeToCollision":
+        # the time-to-collision grid is built over a discrete-action ego's target speeds
+        # (two-way-v0, u-turn-v0): a continuous-action ego has none
+        config["observation"] = {"type": "Kinematics"}
     config.update(overrides)
     return config
 
@@ -142,13 +213,36 @@ def stock_config(env_id: str, dynamical: Optional[bool] = None, **overrides: Any
 def make_stock_env(env_id: str, render_mode: Optional[str] = None, dynamical: Optional[bool] = None,
                    **overrides: Any) -> gymnasium.Env:
     """``gymnasium.make`` a stock env with :func:`stock_config` (the fixed class for
-    the roundabouts and merges)."""
+    the roundabouts, the merges and the two-way road).
+
+    Some stock classes take no ``config`` (``parking-parked-v0``,
+    ``parking-ActionRepeat-v0``) or no ``render_mode`` (``lane-keeping-v0``) in their
+    constructor: they are made without it, then configured (the spaces follow at once,
+    the road at the next reset) and given the render mode. An env that controls more
+    than one vehicle is refused: the controller drives one.
+    """
     register_stock_envs()
+    config = stock_config(env_id, dynamical, **overrides)
+    cls = env_class(env_id)
+    controlled = config.get("controlled_vehicles", cls.default_config().get("controlled_vehicles", 1))
+    if controlled != 1:  # the intersection-multi-agent ids: one action for several egos
+        raise ValueError(f"make_stock_env: {env_id} controls {controlled} vehicles; the controller drives one "
+                         "(pass controlled_vehicles=1)")
+    kwargs: dict[str, Any] = {}
+    if _takes(cls, "config"):
+        kwargs["config"] = config
+    if render_mode is not None and _takes(cls, "render_mode"):
+        kwargs["render_mode"] = render_mode
     with warnings.catch_warnings():
         # torchprobe/roundabout-v0 mirrors highway-env's roundabout-v0, which v1 does not replace
         warnings.filterwarnings("ignore", message=r".*torchprobe/\S+-v\d+ is out of date", category=DeprecationWarning)
-        return gymnasium.make(resolve_id(env_id), config=stock_config(env_id, dynamical, **overrides),
-                              render_mode=render_mode)
+        env = gymnasium.make(resolve_id(env_id), **kwargs)
+    if "config" not in kwargs:
+        env.unwrapped.configure(config)
+        env.unwrapped.define_spaces()
+    if render_mode is not None and "render_mode" not in kwargs:
+        env.unwrapped.render_mode = render_mode
+    return env
 
 
 register_stock_envs()
