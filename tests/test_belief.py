@@ -114,6 +114,24 @@ def test_reweight_extreme_log_likelihoods(rng):
     np.testing.assert_allclose(np.exp(out.log_weights.numpy()), ref, rtol=1e-10, atol=1e-300)
 
 
+def test_reweight_in_float32_stays_normalised_under_log_likelihoods_of_thousands(rng):
+    """Fast traffic under a sharp observer gives log-likelihoods of -1e3..-1e4: lw - logsumexp
+    in float32 loses ~1e-4 to cancellation (two-way-v0 at 30 m/s failed validate() so);
+    the update is normalised to float32's rounding, and still equals Bayes' rule."""
+    B, N, M = 4, 3, 100
+    w = rng.dirichlet(np.ones(M), size=(B, N))
+    b = ParticleBelief(torch.tensor(rng.normal(size=(B, N, M, 3)), dtype=torch.float32),
+                       torch.tensor(np.log(w), dtype=torch.float32))
+    ll64 = -2900.0 - 300.0 * rng.random((B, N, M))
+    out = reweight(b, torch.tensor(ll64, dtype=torch.float32))
+    lse = torch.logsumexp(out.log_weights.double(), dim=-1)
+    assert float(lse.abs().max()) < 2e-6
+    out.validate()
+    post = w * np.exp(ll64 - ll64.max(-1, keepdims=True))
+    post /= post.sum(-1, keepdims=True)
+    np.testing.assert_allclose(np.exp(out.log_weights.double().numpy()), post, atol=2e-4)
+
+
 def test_reweight_mask_and_impossible_rows(rng):
     B, N, M = 1, 3, 6
     w = rng.dirichlet(np.ones(M), size=(B, N))

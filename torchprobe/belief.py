@@ -40,6 +40,10 @@ def init_belief(mean: Tensor, cov: Tensor, batch_size: int, num_agents: int, num
     return ParticleBelief(particles=particles, log_weights=lw)
 
 
+#: |logsumexp| of an update's log-weights above which it is normalised a second time
+_RENORMALISE_ABOVE = 1e-6
+
+
 def reweight(belief: ParticleBelief, log_likelihood: Tensor, mask: Optional[Tensor] = None) -> ParticleBelief:
     """Bayes update in log space: w_m ∝ w_m * exp(log_likelihood_m).
 
@@ -53,6 +57,14 @@ def reweight(belief: ParticleBelief, log_likelihood: Tensor, mask: Optional[Tens
     if mask is not None:
         ok = ok & mask[..., None]
     new = torch.where(ok, lw - torch.where(ok, norm, torch.zeros_like(norm)), belief.log_weights)
+    # log-likelihoods of large magnitude (thousands: fast traffic under a sharp observer)
+    # leave lw - norm off by the rounding of their size (2e-4 in float32); once more from
+    # the result, whose largest entries are near 0, is exact to the dtype's rounding.
+    # Only there, so that every other update keeps its bits.
+    rest = torch.logsumexp(new, dim=-1, keepdim=True)
+    off = ok & (rest.abs() > _RENORMALISE_ABOVE)
+    if bool(off.any()):
+        new = torch.where(off, new - rest, new)
     return ParticleBelief(particles=belief.particles, log_weights=new)
 
 
