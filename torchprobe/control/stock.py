@@ -81,9 +81,8 @@ class ContinuousRewardMixin:
         return super()._rewards(action)
 
 
-class ContinuousRoundaboutEnv(ContinuousRewardMixin, RoundaboutEnv):
-    """``roundabout-v0`` with a reward that works under continuous actions, and the
-    ego's destination (the stock env's ``"nxs"``) in its config."""
+class RoundaboutDestinationMixin:
+    """The ego's destination (the stock env's ``"nxs"``) in the roundabout's config."""
 
     @classmethod
     def default_config(cls) -> dict:
@@ -92,14 +91,23 @@ class ContinuousRoundaboutEnv(ContinuousRewardMixin, RoundaboutEnv):
         return config
 
 
-class ContinuousConnectedLaneRoundaboutEnv(ContinuousRewardMixin, ConnectedLaneRoundaboutEnv):
+class ContinuousRoundaboutEnv(ContinuousRewardMixin, RoundaboutDestinationMixin, RoundaboutEnv):
+    """``roundabout-v0`` with a reward that works under continuous actions, and the
+    ego's destination in its config."""
+
+
+class ContinuousConnectedLaneRoundaboutEnv(ContinuousRewardMixin, RoundaboutDestinationMixin,
+                                           ConnectedLaneRoundaboutEnv):
     """``roundabout-v1`` (connected-lane neighbours) with the same fixes."""
 
-    @classmethod
-    def default_config(cls) -> dict:
-        config = super().default_config()
-        config["destination"] = "nxs"
-        return config
+
+class ContinuousRoundaboutGenericEnv(ContinuousRewardMixin, RoundaboutDestinationMixin, RoundaboutGenericEnv):
+    """``roundabout-generic-v0`` with the same fixes as ``roundabout-v0``."""
+
+
+class ContinuousConnectedLaneRoundaboutGenericEnv(ContinuousRewardMixin, RoundaboutDestinationMixin,
+                                                  ConnectedLaneRoundaboutGenericEnv):
+    """``roundabout-generic-v1`` with the same fixes."""
 
 
 class ContinuousMergeEnv(ContinuousRewardMixin, MergeEnv):
@@ -110,24 +118,12 @@ class ContinuousConnectedLaneMergeEnv(ContinuousRewardMixin, ConnectedLaneMergeE
     """``merge-v1`` with a reward that works under continuous actions."""
 
 
-class ContinuousRoundaboutGenericEnv(ContinuousRewardMixin, RoundaboutGenericEnv):
-    """``roundabout-generic-v0`` with the same fixes as ``roundabout-v0``."""
-
-    @classmethod
-    def default_config(cls) -> dict:
-        config = super().default_config()
-        config["destination"] = "nxs"
-        return config
+class ContinuousMergeGenericEnv(ContinuousRewardMixin, MergeGenericEnv):
+    """``merge-generic-v0`` with a reward that works under continuous actions."""
 
 
-class ContinuousConnectedLaneRoundaboutGenericEnv(ContinuousRewardMixin, ConnectedLaneRoundaboutGenericEnv):
-    """``roundabout-generic-v1`` with the same fixes."""
-
-    @classmethod
-    def default_config(cls) -> dict:
-        config = super().default_config()
-        config["destination"] = "nxs"
-        return config
+class ContinuousConnectedLaneMergeGenericEnv(ContinuousRewardMixin, ConnectedLaneMergeGenericEnv):
+    """``merge-generic-v1`` with a reward that works under continuous actions."""
 
 
 class ContinuousTwoWayEnv(TwoWayEnv):
@@ -142,14 +138,6 @@ class ContinuousTwoWayEnv(TwoWayEnv):
         scaled = utils.lmap(self.vehicle.speed, [speeds[0], speeds[-1]], [0, 1])
         return {"high_speed_reward": float(np.clip(scaled, 0, 1)),
                 "left_lane_reward": (len(neighbours) - 1 - self.vehicle.lane_index[2]) / max(len(neighbours) - 1, 1)}
-
-
-class ContinuousMergeGenericEnv(ContinuousRewardMixin, MergeGenericEnv):
-    """``merge-generic-v0`` with a reward that works under continuous actions."""
-
-
-class ContinuousConnectedLaneMergeGenericEnv(ContinuousRewardMixin, ConnectedLaneMergeGenericEnv):
-    """``merge-generic-v1`` with a reward that works under continuous actions."""
 
 
 def register_stock_envs() -> list[str]:
