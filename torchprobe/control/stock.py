@@ -10,18 +10,18 @@ and steering ±60°; see :mod:`.controller` for what the dynamical bicycle means
 for the action mapping), any other gets ``{"type": "ContinuousAction"}``
 (acceleration ±5 m/s², steering ±45°, kinematic).
 
-``roundabout-v0`` / ``-v1`` and ``merge-v0`` / ``-v1`` (and ``merge-generic-v0`` / ``-v1``) cannot run with continuous
-actions as they are: their reward tests ``action in [0, 2]`` (a discrete lane
-change), which raises on an array already inside ``reset()`` (``gymnasium.make``
-itself fails). :class:`ContinuousRewardMixin` gives them a reward that works:
-the same terms, the lane-change term 0 (a continuous action is no discrete lane
-change). The fixed classes are registered as ``torchprobe/roundabout-v0``,
-``torchprobe/roundabout-v1``, ``torchprobe/merge-v0``, ``torchprobe/merge-v1`` and the
-two generic merges;
-:func:`make_stock_env` picks them for the stock ids. The roundabout's also
-carries ``"destination": "nxs"`` in its config: the exit the stock env plans the
-ego's route to (its ``plan_route_to("nxs")`` is skipped for a continuous-action
-ego, which has no route), so the controller drives the same route.
+The roundabouts and merges (``roundabout-v0`` / ``-v1``, ``merge-v0`` / ``-v1`` and
+their ``-generic`` variants) cannot run with continuous actions as they are: their
+reward tests ``action in [0, 2]`` (a discrete lane change), which raises on an array
+already inside ``reset()`` (``gymnasium.make`` itself fails).
+:class:`ContinuousRewardMixin` gives them a reward that works: the same terms, the
+lane-change term 0 (a continuous action is no discrete lane change). ``two-way-v0``'s
+reward reads a discrete-action ego's speed index; :class:`ContinuousTwoWayEnv` maps
+the speed instead. The fixed classes are registered as ``torchprobe/<stock id>``
+(:data:`FIXED_IDS`), and :func:`make_stock_env` picks them for the stock ids. The
+roundabouts' also carry ``"destination": "nxs"`` in their config: the exit the stock
+env plans the ego's route to (its ``plan_route_to("nxs")`` is skipped for a
+continuous-action ego, which has no route), so the controller drives the same route.
 
 Example:
     env = make_stock_env("roundabout-v0")          # torchprobe/roundabout-v0, 10 Hz, continuous
@@ -36,8 +36,8 @@ from typing import Any, Optional
 
 import gymnasium
 import numpy as np
-from highway_env.envs.merge_env import ConnectedLaneMergeEnv, ConnectedLaneMergeGenericEnv, MergeEnv, MergeGenericEnv
 from highway_env import utils
+from highway_env.envs.merge_env import ConnectedLaneMergeEnv, ConnectedLaneMergeGenericEnv, MergeEnv, MergeGenericEnv
 from highway_env.envs.roundabout_env import (ConnectedLaneRoundaboutEnv, ConnectedLaneRoundaboutGenericEnv,
                                              RoundaboutEnv, RoundaboutGenericEnv)
 from highway_env.envs.two_way_env import TwoWayEnv
@@ -164,11 +164,6 @@ def env_class(env_id: str) -> type:
     return getattr(importlib.import_module(module), name)
 
 
-def default_action_config(env_id: str) -> dict:
-    """The env class's own default ``"action"`` config (without making the env)."""
-    return dict(env_class(env_id).default_config().get("action", {}))
-
-
 def _takes(cls: type, name: str) -> bool:
     """Whether ``cls(...)`` accepts keyword ``name``."""
     params = inspect.signature(cls.__init__).parameters
@@ -185,12 +180,13 @@ def stock_config(env_id: str, dynamical: Optional[bool] = None, **overrides: Any
         overrides: other top-level config keys (``vehicles_count=20``, ``duration=15``);
             a nested dict given here replaces the default one whole, as in highway-env.
     """
-    own = default_action_config(env_id)
+    defaults = env_class(env_id).default_config()
+    own = dict(defaults.get("action", {}))
     action = own if own.get("type") == "ContinuousAction" else {"type": "ContinuousAction"}
     if dynamical is not None:
         action["dynamical"] = bool(dynamical)
     config: dict = {**CONTROL_FREQUENCIES, "action": action}
-    if env_class(env_id).default_config().get("observation", {}).get("type") == "TimeToCollision":
+    if defaults.get("observation", {}).get("type") == "TimeToCollision":
         # the time-to-collision grid is built over a discrete-action ego's target speeds
         # (two-way-v0, u-turn-v0): a continuous-action ego has none
         config["observation"] = {"type": "Kinematics"}
