@@ -7,8 +7,8 @@ import pytest
 import yaml
 
 from torchprobe.cli import main
-from torchprobe.config import (BeliefConfig, ConfigError, DemoConfig, InfoConfig, ObjectiveConfig, RiskConfig,
-                               from_dict, load_config, to_dict)
+from torchprobe.config import (BeliefConfig, ConfigError, DemoConfig, InfoConfig, ObjectiveConfig, PlannerConfig,
+                               RiskConfig, from_dict, load_config, to_dict)
 
 
 def test_defaults():
@@ -130,6 +130,13 @@ def test_out_of_range(data, field):
     with pytest.raises(ConfigError) as ei:
         load_config(DemoConfig, data)
     assert field in str(ei.value)
+
+
+@pytest.mark.parametrize("betas", [[0.9, 1.0], [-0.1, 0.999], [0.9]])
+def test_adam_rates_out_of_range(betas):
+    with pytest.raises(ConfigError, match=r"\.betas: expected .*got") as ei:
+        load_config(PlannerConfig, {"betas": betas})
+    assert str(betas) in str(ei.value)
 
 
 @pytest.mark.parametrize("data,field,hint", [

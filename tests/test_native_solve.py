@@ -28,6 +28,7 @@ VARIANTS = {
     "layer off": {"safety": {"enabled": False}},
     "no utility": {"objective": {"alpha1": 0.0}},
     "no soft barrier": {"objective": {"alpha2": 0.0}},
+    "other Adam rates": {"lr": 0.2, "betas": [0.7, 0.99]},
 }
 
 

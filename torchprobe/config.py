@@ -565,6 +565,10 @@ class PlannerConfig(CheckedConfig):
     name: Literal["probing", "no_probing", "cc_mpc"] = "probing"
     iterations: int = 30  # Adam iteration budget per replanning step
     lr: float = 0.15  # Adam step size on the squashed controls
+    # Adam's decay rates (β1, β2). β1 0.7 ends a third closer to IPOPT's optimum within 30
+    # iterations, but the five scenes' merges were tuned with 0.9 and come later with it
+    # (docs/performance.md)
+    betas: tuple[float, float] = (0.9, 0.999)
     tol: float = 1e-4  # early stop: relative objective decrease below tol ...
     patience: int = 3  # ... for this many consecutive iterations
     accel_bounds: tuple[float, float] = (-5.0, 3.0)  # [m/s²]
@@ -587,6 +591,8 @@ class PlannerConfig(CheckedConfig):
     def check(self, path: str) -> None:
         _positive(path, "iterations", self.iterations)
         _positive(path, "lr", self.lr)
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ConfigError(f"{path}.betas: expected two decay rates in [0, 1), got {list(self.betas)}")
         _non_negative(path, "tol", self.tol)
         _positive(path, "patience", self.patience)
         _positive(path, "fallback_decel", self.fallback_decel)

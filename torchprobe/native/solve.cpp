@@ -26,7 +26,7 @@ namespace {
 
 using torchprobe_native::FootConsts;
 
-constexpr double kBeta1 = 0.9, kBeta2 = 0.999, kEps = 1e-8;  // adam.py's _BETA1, _BETA2, _EPS
+constexpr double kEps = 1e-8;  // adam.py's _EPS
 
 template <typename scalar_t>
 struct Problem {
@@ -52,6 +52,7 @@ struct Problem {
   FootConsts<scalar_t> foot;
   // constants
   scalar_t dt, a1, a2, a3, risk_alpha, L, beta, d_max, tau, lr, tol, w_foot;
+  double beta1, beta2;  // Adam's, in double: 1 - beta is rounded once, as in adam.py
   scalar_t turn_speed;  // [m/s] the yaw authority's (dynamics.yaw_authority); 0: none
 };
 
@@ -496,11 +497,13 @@ void solve_rows(const Problem<scalar_t>& p, scalar_t* best_u, scalar_t* best_f, 
           active = stall < p.patience && finite;
           if (active) {  // Adam with bias correction (adam.py _adam_update)
             const scalar_t step = static_cast<scalar_t>(it + 1);
-            const scalar_t c1 = scalar_t(1) - std::pow(scalar_t(kBeta1), step);
-            const scalar_t c2 = scalar_t(1) - std::pow(scalar_t(kBeta2), step);
+            const scalar_t b1 = scalar_t(p.beta1), b2 = scalar_t(p.beta2);
+            const scalar_t d1 = scalar_t(1 - p.beta1), d2 = scalar_t(1 - p.beta2);
+            const scalar_t c1 = scalar_t(1) - std::pow(b1, step);
+            const scalar_t c2 = scalar_t(1) - std::pow(b2, step);
             for (int64_t i = 0; i < n; ++i) {
-              m[i] = scalar_t(kBeta1) * m[i] + scalar_t(1 - kBeta1) * g[i];
-              v[i] = scalar_t(kBeta2) * v[i] + scalar_t(1 - kBeta2) * g[i] * g[i];
+              m[i] = b1 * m[i] + d1 * g[i];
+              v[i] = b2 * v[i] + d2 * g[i] * g[i];
               z[i] -= p.lr * (m[i] / c1) / (std::sqrt(v[i] / c2) + scalar_t(kEps));
             }
           }
@@ -569,7 +572,7 @@ Inputs prepare(const at::Tensor& state0, const at::Tensor& z0, const at::Tensor&
   TORCH_CHECK(prec.numel() == S * N * K * T * 4 && bures2.numel() == S * N * K * T && probs.numel() == S * N * K &&
                   mask.numel() == S * N,
               "adam_solve: prec (S, N, K, T, 2, 2), bures2 (S, N, K, T), probs (S, N, K), mask (S, N) expected");
-  TORCH_CHECK(consts.size() == 23 && ints.size() == 5, "adam_solve: expected 23 constants and 5 integers");
+  TORCH_CHECK(consts.size() == 25 && ints.size() == 5, "adam_solve: expected 25 constants and 5 integers");
   const auto dt = z0.scalar_type();
   auto c = [&](const at::Tensor& x) { return x.to(dt).contiguous(); };
   auto oc = [&](const c10::optional<at::Tensor>& x) {
@@ -662,7 +665,7 @@ Problem<scalar_t> problem(const Inputs& in) {
   p.c_every = in.chance.empty() ? 1 : static_cast<int64_t>(in.chance[3]);
   p.foot = FootConsts<scalar_t>(in.fc, in.first_free);
   // consts: dt, a1, a2, a3, risk alpha, L, beta, d_max, tau, lr, tol, footprint weight, the controls'
-  // centres (2) and half-widths (2), Q's diagonal (4), R's (2), the turn speed
+  // centres (2) and half-widths (2), Q's diagonal (4), R's (2), the turn speed, Adam's beta1 and beta2
   const std::vector<double>& cs = in.consts;
   p.dt = cs[0]; p.a1 = cs[1]; p.a2 = cs[2]; p.a3 = cs[3]; p.risk_alpha = cs[4]; p.L = cs[5]; p.beta = cs[6];
   p.d_max = cs[7]; p.tau = cs[8]; p.lr = cs[9]; p.tol = cs[10]; p.w_foot = p.middle ? cs[11] : 0.0;
@@ -673,6 +676,8 @@ Problem<scalar_t> problem(const Inputs& in) {
   }
   for (int j = 0; j < 4; ++j) p.q[j] = cs[16 + j];
   p.turn_speed = cs[22];
+  p.beta1 = cs[23];
+  p.beta2 = cs[24];
   return p;
 }
 

@@ -32,7 +32,7 @@ from .squash import centre_half, squash, unsquash
 
 Tensor = torch.Tensor
 
-_BETA1, _BETA2, _EPS = 0.9, 0.999, 1e-8
+_EPS = 1e-8
 
 
 @dataclass
@@ -291,7 +291,7 @@ class Planner:
         f = self.objective(rows, u, aux).total
         (grad,) = torch.autograd.grad(f.sum(), zg)
         with torch.no_grad():
-            return _adam_update(z, m, v, grad, f.detach(), u.detach(), step, self.cfg.lr)
+            return _adam_update(z, m, v, grad, f.detach(), u.detach(), step, self.cfg.lr, self.cfg.betas)
 
     def _compiled_step(self):
         """The same iteration as :meth:`_eager_step`, through torch.func and torch.compile.
@@ -307,7 +307,7 @@ class Planner:
                     return total.sum(), total
 
                 grad, (_, f) = torch.func.grad_and_value(loss, has_aux=True)(z)
-                return _adam_update(z, m, v, grad, f, squash(z, bounds), step, self.cfg.lr)
+                return _adam_update(z, m, v, grad, f, squash(z, bounds), step, self.cfg.lr, self.cfg.betas)
 
             self._compiled = torch.compile(step, dynamic=False)
         return self._compiled
@@ -397,14 +397,16 @@ class Planner:
 
 
 
-def _adam_update(z: Tensor, m: Tensor, v: Tensor, grad: Tensor, f: Tensor, u: Tensor, step: Tensor, lr: float):
-    """Adam with bias correction; rows whose f or gradient is non-finite get a zero step.
-    Shapes: z, m, v, grad, u (R, T, 2); f (R,); step a 0-d tensor (iteration number)."""
+def _adam_update(z: Tensor, m: Tensor, v: Tensor, grad: Tensor, f: Tensor, u: Tensor, step: Tensor, lr: float,
+                 betas: tuple[float, float]):
+    """Adam with bias correction, decay rates ``betas``; rows whose f or gradient is non-finite
+    get a zero step. Shapes: z, m, v, grad, u (R, T, 2); f (R,); step a 0-d tensor (iteration number)."""
+    b1, b2 = betas
     finite = torch.isfinite(f) & torch.isfinite(grad).flatten(1).all(1)
     g = torch.where(finite[:, None, None], grad, torch.zeros_like(grad))
-    m_new = _BETA1 * m + (1 - _BETA1) * g
-    v_new = _BETA2 * v + (1 - _BETA2) * g * g
-    m_hat = m_new / (1 - _BETA1**step)
-    v_hat = v_new / (1 - _BETA2**step)
+    m_new = b1 * m + (1 - b1) * g
+    v_new = b2 * v + (1 - b2) * g * g
+    m_hat = m_new / (1 - b1**step)
+    v_hat = v_new / (1 - b2**step)
     z_new = z - lr * m_hat / (v_hat.sqrt() + _EPS)
     return z_new, m_new, v_new, f, u, finite

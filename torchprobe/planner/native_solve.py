@@ -101,7 +101,7 @@ def _arguments(cfg: PlannerConfig, scene: PreparedScene, state0: Tensor, referen
               oc.behaviour.distance_cap, oc.info.tau, cfg.lr, cfg.tol,
               cfg.safety.weight if cfg.safety.enabled else 0.0,
               0.5 * (alo + ahi), 0.5 * (ylo + yhi), 0.5 * (ahi - alo), 0.5 * (yhi - ylo),
-              *scene.q.tolist(), *scene.r.tolist(), oc.turn_speed]
+              *scene.q.tolist(), *scene.r.tolist(), oc.turn_speed, *cfg.betas]
     ints = [cfg.iterations, cfg.patience, int(oc.utility.frame == "reference"), int(oc.risk.about == "reference"),
             int(oc.info.tau_scale == "per_mode")]
     args = [state0, z0, u0, reference, per, p.means, scene.prec, scene.bures2, p.probs, scene.mask,
