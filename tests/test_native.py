@@ -141,7 +141,7 @@ def test_native_check_equals_the_torch_check(seed):
     scenes.append(lane_scene([], [(0.0, 0.0, 1.0)], batch_size=4))
     seen = set()
     for cfg in (SafetyConfig(), SafetyConfig(circles=2, check_margin=0.3, follower_response=0.55),
-                SafetyConfig(terminal=False, prob_floor=0.3), SafetyConfig(check_closing_time=0.3)):
+                SafetyConfig(terminal=False, prob_floor=0.3)):
         for s in scenes:
             p = s.prediction
             states = _plans_near_agents(p.means, seed) if p.means.shape[1] else s.reference

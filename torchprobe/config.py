@@ -527,11 +527,6 @@ class SafetyConfig(CheckedConfig):
     # within this (so a car ahead in the next lane does not)
     lateral_margin: float = 0.3
     check_margin: float = 0.0  # [m] the final check grows every body by this on each side
-    # [s] and by half the distance the pair closes in this time (their centres' closing
-    # speed at that step): highway-env counts bodies that would touch within its next
-    # sub-step as crashed, and a fixed margin costs as much beside a slow follower as against
-    # a car crossing at speed
-    check_closing_time: float = 0.0
     # [s] a mode that would run into the ego from behind (behind it, heading the same
     # way within 60°) is guarded only this far into the horizon: after its response
     # time the follower keeps its distance (RSS's rule for the rear car). Without it a
@@ -551,7 +546,6 @@ class SafetyConfig(CheckedConfig):
         _positive(path, "leader_brake", self.leader_brake)
         _non_negative(path, "lateral_margin", self.lateral_margin)
         _non_negative(path, "check_margin", self.check_margin)
-        _non_negative(path, "check_closing_time", self.check_closing_time)
         _non_negative(path, "follower_response", self.follower_response)
 
 

@@ -120,42 +120,6 @@ def test_check_finds_a_plan_into_a_standing_car():
     assert bool(check_plans(into, two, CFG, 5.0, 0.1).ok)
 
 
-def test_closing_speeds_against_the_relative_motion():
-    from torchprobe.safety.layer import closing_speeds
-
-    t = torch.arange(1, 6, dtype=torch.float64) * 0.1
-    # the ego at 10 m/s along x from 0; a car 30 m ahead coming at 5 m/s, one 30 m ahead at
-    # 15 m/s (parting), one 20 m to the side at the ego's speed (neither closing nor parting)
-    ego = torch.stack([10.0 * t, 0 * t, 0 * t, torch.full_like(t, 10.0)], -1)[None]
-    cars = torch.stack([torch.stack([30.0 - 5.0 * t, 0 * t], -1), torch.stack([30.0 + 15.0 * t, 0 * t], -1),
-                        torch.stack([10.0 * t, torch.full_like(t, 20.0)], -1)])
-    v = closing_speeds(ego, cars[None, :, None], 0.1)[0, :, 0]
-    assert torch.allclose(v[0], torch.full_like(t, 15.0)) and torch.allclose(v[1:], torch.zeros(2, 5, dtype=t.dtype))
-    # crossing at right angles: the rate the centre distance shrinks, |d| from sqrt(x^2 + y^2)
-    cross = torch.stack([torch.full_like(t, 20.0), -20.0 + 10.0 * t], -1)  # a car 20 m ahead driving up at 10 m/s
-    v = closing_speeds(ego, cross[None, None, None], 0.1)[0, 0, 0]
-    d = cross - ego[0, :, :2]
-    assert torch.allclose(v, -((torch.tensor([0.0, 10.0]) - torch.tensor([10.0, 0.0])) * d).sum(-1) / d.norm(dim=-1))
-
-
-def test_closing_time_grows_the_check_by_the_closing_distance():
-    # a car ahead at 1 m/s; the plan's front bumper ends 1 m behind its rear bumper, the
-    # plan's speed 10 m/s: the pair closes at 9 m/s, so a check looking 0.1 s ahead passes
-    # (0.9 m) and one looking 0.12 s ahead (1.08 m) does not
-    s = lane_scene([(8.0, 0.0, 1.0)], [(0.0, 0.0, 1.0)], ego=(0.0, 0.0, 0.0, 10.0))
-    T = s.prediction.horizon
-    t = torch.arange(T + 1, dtype=torch.float64) * 0.1
-    end = 8.0 + 1.0 * t[-1] - 5.0 - 1.0
-    plan = torch.stack([end * t / t[-1], 0 * t, 0 * t, torch.full_like(t, 10.0)], -1)[None]
-    from torchprobe.native import resolve
-
-    for closing_time, ok in [(0.0, True), (0.1, True), (0.12, False)]:
-        cfg = SafetyConfig(terminal=False, check_closing_time=closing_time)
-        for native in (False, resolve("native", "cpu")):
-            res = check_plans(plan, s.prediction, cfg, 5.0, 0.1, native=native)
-            assert bool(res.footprint_ok) == ok, (closing_time, native)
-
-
 def _overlaps(states, pred, cfg):
     """Exact box overlap of plans (B, T+1, 4) with every guarded moving mode."""
     bodies = agent_bodies(pred.means, cfg, 0.1)

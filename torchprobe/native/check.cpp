@@ -60,8 +60,8 @@ void check_rows(const scalar_t* ego, const scalar_t* middle, const scalar_t* tan
                 int64_t per, int64_t N, int64_t K, int64_t T, int64_t C, const std::vector<double>& k,
                 int64_t first_free, bool* footprint_ok, bool* terminal_ok, scalar_t* min_margin) {
   const scalar_t length = k[0], width = k[1], m = k[2], body_r = k[3], two_r = k[4], lat_lim = k[5],
-                 brake = k[6], lead_brake = k[7], dt = k[8], follower_cos = k[9], closing_time = k[10];
-  const scalar_t hl0 = scalar_t(0.5) * (length + 2 * m), hw0 = scalar_t(0.5) * (width + 2 * m);
+                 brake = k[6], lead_brake = k[7], dt = k[8], follower_cos = k[9];
+  const scalar_t hl = scalar_t(0.5) * (length + 2 * m), hw = scalar_t(0.5) * (width + 2 * m);
   const int64_t NKT = N * K * T, plane = (P / per) * NKT, S = static_cast<int64_t>(steps.size());
   const scalar_t inf = std::numeric_limits<scalar_t>::infinity();
   at::parallel_for(0, P, 1, [&](int64_t p0, int64_t p1) {
@@ -78,17 +78,6 @@ void check_rows(const scalar_t* ego, const scalar_t* middle, const scalar_t* tan
           const scalar_t c = std::cos(th), s = std::sin(th);
           const scalar_t mx = middle[e], my = middle[plane + e];
           const scalar_t dx = mx - x, dy = my - y;  // the mode relative to the ego
-          // grown by half the distance the pair closes in closing_time (layer.py closing_speeds)
-          scalar_t hl = hl0, hw = hw0;
-          if (closing_time > 0 && T > 1) {
-            const int64_t t0 = t > 0 ? t - 1 : 0, t1 = t > 0 ? t : 1, e0 = e - t + t0, e1 = e - t + t1;
-            const scalar_t vx = (middle[e1] - middle[e0]) / dt - ep[t * 4 + 3] * c;
-            const scalar_t vy = (middle[plane + e1] - middle[plane + e0]) / dt - ep[t * 4 + 3] * s;
-            const scalar_t rate = (vx * dx + vy * dy) / std::max(std::hypot(dx, dy), scalar_t(1e-9));
-            const scalar_t grow = scalar_t(0.5) * closing_time * std::max(-rate, scalar_t(0));
-            hl += grow;
-            hw += grow;
-          }
           // disc over the body of an agent of unknown heading: box-to-disc distance
           const scalar_t lon = std::abs(c * dx + s * dy) - hl, lat = std::abs(-s * dx + c * dy) - hw;
           const scalar_t out = std::hypot(std::max(lon, scalar_t(0)), std::max(lat, scalar_t(0)));
@@ -146,7 +135,7 @@ std::vector<at::Tensor> check_plans(const at::Tensor& ego, const at::Tensor& mid
                                     at::ArrayRef<double> consts_ref, int64_t first_free, int64_t per) {
   const std::vector<int64_t> steps(steps_ref.begin(), steps_ref.end());
   const std::vector<double> consts(consts_ref.begin(), consts_ref.end());
-  TORCH_CHECK(consts.size() == 11, "check_plans: expected 11 constants, got ", consts.size());
+  TORCH_CHECK(consts.size() == 10, "check_plans: expected 10 constants, got ", consts.size());
   TORCH_CHECK(ego.dim() == 3 && ego.size(2) == 4, "check_plans: ego must be (P, T, 4), got ", ego.sizes());
   TORCH_CHECK(heading.dim() == 4, "check_plans: heading must be (B, N, K, T), got ", heading.sizes());
   const int64_t P = ego.size(0), T = ego.size(1), N = heading.size(1), K = heading.size(2), C = offsets.size(0);

@@ -36,11 +36,11 @@ def _axes(heading: Tensor) -> Tensor:
 
 
 def boxes_overlap(pos_a: Tensor, heading_a: Tensor, pos_b: Tensor, heading_b: Tensor,
-                  length: float = 5.0, width: float = 2.0, margin: float | Tensor = 0.0) -> Tensor:
+                  length: float = 5.0, width: float = 2.0, margin: float = 0.0) -> Tensor:
     """Whether two boxes, each grown by ``margin`` [m] on every side, overlap
     (separating-axis test on the four edge normals). Touching counts as overlap.
 
-    pos_*: (..., 2), heading_*: (...), margin scalar or (...) broadcastable -> (...) bool.
+    pos_*: (..., 2), heading_*: (...) broadcastable -> (...) bool.
     """
     L, W = length + 2.0 * margin, width + 2.0 * margin
     shape = torch.broadcast_shapes(pos_a.shape[:-1], heading_a.shape, pos_b.shape[:-1], heading_b.shape)

@@ -257,8 +257,6 @@ def check_bodies(states: Tensor, bodies: AgentBodies, guarded: Tensor, cfg: Safe
         guarded = guarded[..., None]  # (B, N, K, 1)
         e_pos, e_th = ego[:, None, None, :, :2], ego[:, None, None, :, 2]
         m = cfg.check_margin
-        if cfg.check_closing_time > 0:
-            m = m + 0.5 * cfg.check_closing_time * closing_speeds(ego, means, dt)
         box_hit = boxes_overlap(e_pos, e_th, means, bodies.heading, cfg.length, cfg.width, m)
         disc = box_disc_distance(e_pos, e_th, means, body_radius(cfg), cfg.length + 2 * m,
                                  cfg.width + 2 * m)
@@ -283,31 +281,13 @@ def check_bodies(states: Tensor, bodies: AgentBodies, guarded: Tensor, cfg: Safe
                            min_margin=min_margin, first_hit=first_hit)
 
 
-def closing_speeds(ego: Tensor, means: Tensor, dt: float) -> Tensor:
-    """How fast each mode's centre and the plan's close in on each other at each step
-    [m/s] (0 where they part): ``ego (B, T, 4)`` the plan's states at steps 1..T,
-    ``means (B, N, K, T, 2)`` the modes' centres there -> (B, N, K, T). A mode's velocity
-    is its centre's backward difference over ``dt`` (the forward one at the first step)."""
-    T = means.shape[-2]
-    if T < 2:
-        return means.new_zeros(means.shape[:-1])
-    step = (means[..., 1:, :] - means[..., :-1, :]) / dt  # (B, N, K, T-1, 2)
-    v_agent = torch.cat([step[..., :1, :], step], dim=-2)
-    th, v = ego[..., 2], ego[..., 3]
-    v_ego = torch.stack([v * torch.cos(th), v * torch.sin(th)], -1)[:, None, None]  # (B, 1, 1, T, 2)
-    d = means - ego[:, None, None, :, :2]
-    rate = ((v_agent - v_ego) * d).sum(-1) / d.norm(dim=-1).clamp_min(1e-9)  # d|d|/dt
-    return (-rate).clamp_min(0.0)
-
-
 def _check_native(states: Tensor, guarded: Tensor, cfg: SafetyConfig, brake: float, dt: float,
                   bodies: AgentBodies, per: int = 1) -> SafetyCheck:
     ego = states[:, 1:]
     T = ego.shape[1]
     steps = list(RSS_STEPS) if cfg.terminal and bodies.heading.shape[1] > 0 else []
     consts = [cfg.length, cfg.width, cfg.check_margin, body_radius(cfg), 2.0 * cover_radius(cfg),
-              cfg.width + cfg.lateral_margin, float(brake), cfg.leader_brake, float(dt), FOLLOWER_COS,
-              cfg.check_closing_time]
+              cfg.width + cfg.lateral_margin, float(brake), cfg.leader_brake, float(dt), FOLLOWER_COS]
     footprint_ok, terminal_ok, margin = torch.ops.torchprobe.check_plans(
         ego, bodies.middle, bodies.tangent, bodies.heading, bodies.known, bodies.extra, guarded, bodies.at,
         bodies.velocity, bodies.offsets.to(ego.dtype), steps, consts, first_free_step(cfg, dt, T), per)
