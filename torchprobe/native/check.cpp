@@ -19,8 +19,8 @@ namespace {
 template <typename scalar_t>
 struct Box {
   scalar_t cx[4], cy[4], ax[2], ay[2];  // corners (counter-clockwise) and edge normals
-  Box(scalar_t x, scalar_t y, scalar_t th, scalar_t hl, scalar_t hw) {
-    const scalar_t c = std::cos(th), s = std::sin(th);
+  // c, s: the cos and sin of the box's heading
+  Box(scalar_t x, scalar_t y, scalar_t c, scalar_t s, scalar_t hl, scalar_t hw) {
     const scalar_t sx[4] = {1, -1, -1, 1}, sy[4] = {1, 1, -1, -1};
     for (int i = 0; i < 4; ++i) {
       const scalar_t lx = sx[i] * hl, ly = sy[i] * hw;
@@ -64,18 +64,32 @@ void check_rows(const scalar_t* ego, const scalar_t* middle, const scalar_t* tan
   const scalar_t hl = scalar_t(0.5) * (length + 2 * m), hw = scalar_t(0.5) * (width + 2 * m);
   const int64_t NKT = N * K * T, plane = (P / per) * NKT, S = static_cast<int64_t>(steps.size());
   const scalar_t inf = std::numeric_limits<scalar_t>::infinity();
+  // the trigonometry once: the modes' headings per scene entry, the plan's per step
+  const int64_t B = P / per;
+  std::vector<scalar_t> agent_trig(2 * B * NKT);
+  at::parallel_for(0, B * NKT, 1024, [&](int64_t e0, int64_t e1) {
+    for (int64_t e = e0; e < e1; ++e) {
+      agent_trig[2 * e] = std::cos(heading[e]);
+      agent_trig[2 * e + 1] = std::sin(heading[e]);
+    }
+  });
   at::parallel_for(0, P, 1, [&](int64_t p0, int64_t p1) {
+    std::vector<scalar_t> ego_trig(2 * T);
     for (int64_t p = p0; p < p1; ++p) {
       bool fp_ok = true, term_ok = true;
       scalar_t gap_min = inf;
       const scalar_t* ep = ego + p * T * 4;
       const int64_t b = p / per;  // the plan's scene
+      for (int64_t t = 0; t < T; ++t) {
+        ego_trig[2 * t] = std::cos(ep[t * 4 + 2]);
+        ego_trig[2 * t + 1] = std::sin(ep[t * 4 + 2]);
+      }
       for (int64_t nk = 0; nk < N * K; ++nk) {
         if (!guarded[b * N * K + nk]) continue;
         for (int64_t t = 0; t < T; ++t) {
           const int64_t e = b * NKT + nk * T + t;
-          const scalar_t x = ep[t * 4], y = ep[t * 4 + 1], th = ep[t * 4 + 2];
-          const scalar_t c = std::cos(th), s = std::sin(th);
+          const scalar_t x = ep[t * 4], y = ep[t * 4 + 1];
+          const scalar_t c = ego_trig[2 * t], s = ego_trig[2 * t + 1];
           const scalar_t mx = middle[e], my = middle[plane + e];
           const scalar_t dx = mx - x, dy = my - y;  // the mode relative to the ego
           // disc over the body of an agent of unknown heading: box-to-disc distance
@@ -83,7 +97,8 @@ void check_rows(const scalar_t* ego, const scalar_t* middle, const scalar_t* tan
           const scalar_t out = std::hypot(std::max(lon, scalar_t(0)), std::max(lat, scalar_t(0)));
           const scalar_t disc = out + std::min(std::max(lon, lat), scalar_t(0)) - body_r;
           const bool kn = known[e];
-          bool hit = kn ? overlap(Box<scalar_t>(x, y, th, hl, hw), Box<scalar_t>(mx, my, heading[e], hl, hw))
+          bool hit = kn ? overlap(Box<scalar_t>(x, y, c, s, hl, hw),
+                                  Box<scalar_t>(mx, my, agent_trig[2 * e], agent_trig[2 * e + 1], hl, hw))
                         : disc <= 0;
           const scalar_t tx = tangent[e], ty = tangent[plane + e];
           const bool follower = (c * dx + s * dy) < 0 && (c * tx + s * ty) > follower_cos && t >= first_free;
@@ -109,8 +124,8 @@ void check_rows(const scalar_t* ego, const scalar_t* middle, const scalar_t* tan
         }
         for (int64_t si = 0; si < S && term_ok; ++si) {  // RSS distance to a guarded mode ahead
           const int64_t t = ((steps[si] % T) + T) % T;
-          const scalar_t x = ep[t * 4], y = ep[t * 4 + 1], th = ep[t * 4 + 2];
-          const scalar_t c = std::cos(th), s = std::sin(th);
+          const scalar_t x = ep[t * 4], y = ep[t * 4 + 1];
+          const scalar_t c = ego_trig[2 * t], s = ego_trig[2 * t + 1];
           const int64_t q = ((b * N * K + nk) * S + si) * 2;
           const scalar_t ddx = at[q] - x, ddy = at[q + 1] - y;
           const scalar_t lon = c * ddx + s * ddy, lat = -s * ddx + c * ddy;
