@@ -510,3 +510,22 @@ def test_observed_keep_lane_follows_the_route_through_the_turn():
             turned += 1
     assert turned >= 1  # the fixed scene has left and right turners within reach
     env.close()
+
+
+def test_agents_stop_instead_of_reversing():
+    # highway-env's IDM brakes through zero speed into reverse; the scene's drivers stop
+    env = IntersectionEnv(config="MC")
+    env.reset(seed=0)
+    car = env.agents[0]
+    car.speed = 0.2
+    car.action = {"steering": 0.0, "acceleration": -6.0}
+    x0 = car.position.copy()
+    car.step(0.05)
+    assert car.speed == 0.0
+    np.testing.assert_allclose(np.linalg.norm(car.position - x0), 0.2 * 0.05, rtol=1e-9)  # this step at 0.2 m/s
+    car.action = {"steering": 0.0, "acceleration": -6.0}
+    car.step(0.05)
+    assert car.speed == 0.0
+    car.action = {"steering": 0.0, "acceleration": 2.0}  # and drives off again
+    car.step(0.05)
+    assert car.speed == pytest.approx(0.1)

@@ -149,6 +149,14 @@ class IntersectionIDMVehicle(IDMVehicle):
     MAX_STEERING_ANGLE = np.pi / 3
     DELTA_SPEED = 5
 
+    def step(self, dt: float) -> None:
+        # a braking driver stops: highway-env's IDM brakes through zero into reverse (its
+        # speed is clipped only at -40 m/s), and cars standing in the box backed into the
+        # ego waiting at its stop line (seeds 5067, 5091, 5095, at up to 4 m/s)
+        if not self.crashed and self.speed >= 0:
+            self.action["acceleration"] = max(float(self.action["acceleration"]), -self.speed / dt)
+        super().step(dt)
+
     def on_state_update(self) -> None:
         _fast_state_update(self)
 
