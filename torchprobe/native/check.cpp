@@ -62,10 +62,9 @@ void check_rows(const scalar_t* ego, const scalar_t* middle, const scalar_t* tan
   const scalar_t length = k[0], width = k[1], m = k[2], body_r = k[3], two_r = k[4], lat_lim = k[5],
                  brake = k[6], lead_brake = k[7], dt = k[8], follower_cos = k[9];
   const scalar_t hl = scalar_t(0.5) * (length + 2 * m), hw = scalar_t(0.5) * (width + 2 * m);
-  const int64_t NKT = N * K * T, plane = (P / per) * NKT, S = static_cast<int64_t>(steps.size());
+  const int64_t B = P / per, NKT = N * K * T, plane = B * NKT, S = static_cast<int64_t>(steps.size());
   const scalar_t inf = std::numeric_limits<scalar_t>::infinity();
   // the trigonometry once: the modes' headings per scene entry, the plan's per step
-  const int64_t B = P / per;
   std::vector<scalar_t> agent_trig(2 * B * NKT);
   at::parallel_for(0, B * NKT, 1024, [&](int64_t e0, int64_t e1) {
     for (int64_t e = e0; e < e1; ++e) {

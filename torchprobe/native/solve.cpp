@@ -52,7 +52,7 @@ struct Problem {
   FootConsts<scalar_t> foot;
   // constants
   scalar_t dt, a1, a2, a3, risk_alpha, L, beta, d_max, tau, lr, tol, w_foot;
-  double beta1, beta2;  // Adam's, in double: 1 - beta is rounded once, as in adam.py
+  scalar_t beta1, beta2, keep1, keep2;  // Adam's decay rates and 1 - each (rounded once, as in adam.py)
   scalar_t turn_speed;  // [m/s] the yaw authority's (dynamics.yaw_authority); 0: none
 };
 
@@ -497,13 +497,11 @@ void solve_rows(const Problem<scalar_t>& p, scalar_t* best_u, scalar_t* best_f, 
           active = stall < p.patience && finite;
           if (active) {  // Adam with bias correction (adam.py _adam_update)
             const scalar_t step = static_cast<scalar_t>(it + 1);
-            const scalar_t b1 = scalar_t(p.beta1), b2 = scalar_t(p.beta2);
-            const scalar_t d1 = scalar_t(1 - p.beta1), d2 = scalar_t(1 - p.beta2);
-            const scalar_t c1 = scalar_t(1) - std::pow(b1, step);
-            const scalar_t c2 = scalar_t(1) - std::pow(b2, step);
+            const scalar_t c1 = scalar_t(1) - std::pow(p.beta1, step);
+            const scalar_t c2 = scalar_t(1) - std::pow(p.beta2, step);
             for (int64_t i = 0; i < n; ++i) {
-              m[i] = b1 * m[i] + d1 * g[i];
-              v[i] = b2 * v[i] + d2 * g[i] * g[i];
+              m[i] = p.beta1 * m[i] + p.keep1 * g[i];
+              v[i] = p.beta2 * v[i] + p.keep2 * g[i] * g[i];
               z[i] -= p.lr * (m[i] / c1) / (std::sqrt(v[i] / c2) + scalar_t(kEps));
             }
           }
@@ -678,6 +676,8 @@ Problem<scalar_t> problem(const Inputs& in) {
   p.turn_speed = cs[22];
   p.beta1 = cs[23];
   p.beta2 = cs[24];
+  p.keep1 = 1.0 - cs[23];
+  p.keep2 = 1.0 - cs[24];
   return p;
 }
 

@@ -151,8 +151,7 @@ class IntersectionIDMVehicle(IDMVehicle):
 
     def step(self, dt: float) -> None:
         # a braking driver stops: highway-env's IDM brakes through zero into reverse (its
-        # speed is clipped only at -40 m/s), and cars standing in the box backed into the
-        # ego waiting at its stop line (seeds 5067, 5091, 5095, at up to 4 m/s)
+        # speed is clipped only at -40 m/s), into whoever waits behind it (docs/evaluation.md)
         if not self.crashed and self.speed >= 0:
             self.action["acceleration"] = max(float(self.action["acceleration"]), -self.speed / dt)
         super().step(dt)
